@@ -1,0 +1,3 @@
+"""gaitlab: interactive gait tuning for quadruped robots."""
+
+__version__ = "0.1.0"
