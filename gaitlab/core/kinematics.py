@@ -1,0 +1,845 @@
+"""Leg forward and inverse kinematics for quadrupeds with three revolute joints per leg.
+
+Numpy only: this module knows nothing about URDF files. :class:`LegChains` holds the
+geometry of the four legs (in :data:`gaitlab.core.legs.LEG_NAMES` order) as arrays; the robot
+model (:mod:`gaitlab.robot.model`) builds it from a URDF.
+
+Chain convention (the URDF one). For leg ``l`` the foot position in the body frame is
+
+    p = O[l,0] R(a[l,0], q0) O[l,1] R(a[l,1], q1) O[l,2] R(a[l,2], q2) f[l]
+
+where ``O[l,k]`` is the fixed homogeneous transform from the previous frame (the body frame for
+``k = 0``, else the frame of joint ``k-1`` after its rotation) to joint ``k``'s frame,
+``R(a, q)`` the rotation by ``q`` about the unit axis ``a`` (in joint ``k``'s frame) and
+``f[l]`` the foot point in the frame of joint 2 after its rotation.
+
+Inverse kinematics solvers share the small :class:`LegIKSolver` interface: the closed form
+:class:`ClosedFormLegIK` for the standard layout (abduction about x, hip and knee about y, no
+rotated joint origins) and the damped least squares :class:`NumericLegIK` for any other
+3-revolute chain. :func:`make_leg_ik` picks the right one. Neither clips silently: a target out
+of reach or a solution outside the joint limits is flagged in :class:`IKResult`.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from gaitlab.core.legs import JOINTS_PER_LEG, LEG_NAMES, NUM_LEGS
+from gaitlab.errors import KinematicsError
+
+__all__ = [
+    "JOINT_LABELS",
+    "REACH_TOLERANCE",
+    "LegChains",
+    "IKResult",
+    "LegIKSolver",
+    "ClosedFormLegIK",
+    "NumericLegIK",
+    "make_leg_ik",
+    "forward_kinematics",
+    "joint_positions",
+]
+
+JOINT_LABELS: tuple[str, str, str] = ("abduction", "hip", "knee")
+"""Human-readable names of the three joints of a leg, used in messages."""
+
+REACH_TOLERANCE = 1e-6
+"""A target counts as reachable when the solved foot lies closer than this to it [m]."""
+
+_LAYOUT_TOL = 1e-9
+_TWO_PI = 2.0 * math.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
+_CHUNK_ROBOTS = 2048  # (4, 2048) float temporaries = 64 kB, below glibc's 128 kB mmap threshold
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def _wrap_centres(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Centre of each joint range [rad]; angles are wrapped to within pi of it.
+
+    Both limits finite: the middle of the range. One-sided: pi inside the finite limit, so any
+    wrapped angle satisfies it. Continuous: 0.
+    """
+    lo_ok = np.isfinite(lower)
+    hi_ok = np.isfinite(upper)
+    centre = np.zeros_like(lower)
+    both = lo_ok & hi_ok
+    centre[both] = 0.5 * (lower[both] + upper[both])
+    centre[lo_ok & ~hi_ok] = lower[lo_ok & ~hi_ok] + math.pi
+    centre[hi_ok & ~lo_ok] = upper[hi_ok & ~lo_ok] - math.pi
+    return centre
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class LegChains:
+    """Geometry of the four legs, legs in :data:`~gaitlab.core.legs.LEG_NAMES` order.
+
+    All arrays are copied and made read-only. Joint axes are normalised.
+    """
+
+    joint_origins: np.ndarray
+    """Shape (4, 3, 4, 4): fixed homogeneous transform from the previous frame (body frame for
+    joint 0, else joint k-1's frame after its rotation) to joint k's frame; translations in [m].
+    It composes every URDF joint origin on the path, fixed joints in between included."""
+
+    joint_axes: np.ndarray
+    """Shape (4, 3, 3): unit rotation axis of each joint, in its own frame."""
+
+    foot_offset: np.ndarray
+    """Shape (4, 3): foot point in the frame of joint 2 after its rotation [m]."""
+
+    lower: np.ndarray
+    """Shape (4, 3): lower joint limits [rad]; -inf for continuous joints."""
+
+    upper: np.ndarray
+    """Shape (4, 3): upper joint limits [rad]; +inf for continuous joints."""
+
+    def __post_init__(self) -> None:
+        shapes = {
+            "joint_origins": (NUM_LEGS, JOINTS_PER_LEG, 4, 4),
+            "joint_axes": (NUM_LEGS, JOINTS_PER_LEG, 3),
+            "foot_offset": (NUM_LEGS, 3),
+            "lower": (NUM_LEGS, JOINTS_PER_LEG),
+            "upper": (NUM_LEGS, JOINTS_PER_LEG),
+        }
+        arrays = {}
+        for name, shape in shapes.items():
+            try:
+                array = np.array(getattr(self, name), dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise KinematicsError(f"LegChains.{name} is not a numeric array: {exc}") from exc
+            if array.shape != shape:
+                raise KinematicsError(
+                    f"LegChains.{name} must have shape {shape}, got {array.shape}"
+                )
+            arrays[name] = array
+        for name in ("joint_origins", "joint_axes", "foot_offset"):
+            if not np.isfinite(arrays[name]).all():
+                raise KinematicsError(f"LegChains.{name} contains non-finite values")
+        lower, upper = arrays["lower"], arrays["upper"]
+        if np.isnan(lower).any() or np.isnan(upper).any():
+            raise KinematicsError("LegChains joint limits contain NaN")
+        if (lower > upper).any():
+            leg, joint = np.argwhere(lower > upper)[0]
+            raise KinematicsError(
+                f"{LEG_NAMES[leg]} {JOINT_LABELS[joint]} joint: lower limit "
+                f"{lower[leg, joint]:.3f} rad above upper limit {upper[leg, joint]:.3f} rad"
+            )
+        origins = arrays["joint_origins"]
+        if not np.allclose(origins[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=1e-12):
+            raise KinematicsError("LegChains.joint_origins must be homogeneous (last row 0 0 0 1)")
+        rot = origins[..., :3, :3]
+        if not np.allclose(rot @ np.swapaxes(rot, -1, -2), np.eye(3), atol=1e-6):
+            raise KinematicsError("LegChains.joint_origins rotations are not orthonormal")
+        norms = np.linalg.norm(arrays["joint_axes"], axis=-1)
+        if (norms < 1e-12).any():
+            raise KinematicsError("LegChains.joint_axes contains a zero axis")
+        arrays["joint_axes"] = arrays["joint_axes"] / norms[..., None]
+        for name, array in arrays.items():
+            object.__setattr__(self, name, _frozen(array))
+
+    def __repr__(self) -> str:
+        hips = ", ".join(f"({x:.3f}, {y:.3f}, {z:.3f})" for x, y, z in self.hip_positions)
+        return f"LegChains(standard_layout={self.is_standard_layout}, hips=[{hips}])"
+
+    @cached_property
+    def is_standard_layout(self) -> bool:
+        """True when the closed-form IK applies.
+
+        Every joint origin rotation is the identity, joint 0 turns about +-x and joints 1 and 2
+        about +-y (tolerance 1e-9). Origin translations are arbitrary.
+        """
+        rot = self.joint_origins[..., :3, :3]
+        if np.abs(rot - np.eye(3)).max() > _LAYOUT_TOL:
+            return False
+        axes = np.abs(self.joint_axes)
+        expected = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+        return bool(np.abs(axes - expected).max() <= _LAYOUT_TOL)
+
+    @cached_property
+    def hip_positions(self) -> np.ndarray:
+        """Shape (4, 3): origin of joint 0 (the hip) in the body frame [m]."""
+        return _frozen(self.joint_origins[:, 0, :3, 3].copy())
+
+    @cached_property
+    def max_hip_distance(self) -> np.ndarray:
+        """Shape (4,): largest distance from joint 0's origin to the foot, limits ignored [m].
+
+        Exact for the standard layout (the leg's lateral offset and the sagittal lengths
+        combine as sqrt(d^2 + (|t1_xz| + thigh + shank)^2)); the triangle-inequality bound
+        ``|t1| + |t2| + |f|`` otherwise.
+        """
+        t = self.joint_origins[:, :, :3, 3]
+        if self.is_standard_layout:
+            lateral = t[:, 1, 1] + t[:, 2, 1] + self.foot_offset[:, 1]
+            sagittal = (
+                np.hypot(t[:, 1, 0], t[:, 1, 2])
+                + np.hypot(t[:, 2, 0], t[:, 2, 2])
+                + np.hypot(self.foot_offset[:, 0], self.foot_offset[:, 2])
+            )
+            out = np.hypot(lateral, sagittal)
+        else:
+            out = (
+                np.linalg.norm(t[:, 1], axis=-1)
+                + np.linalg.norm(t[:, 2], axis=-1)
+                + np.linalg.norm(self.foot_offset, axis=-1)
+            )
+        return _frozen(out)
+
+    @cached_property
+    def _joint_maps(self) -> np.ndarray:
+        """Shape (3, 12, 36): per joint k, the row-vector map x -> [O_k x, O_k K_k x, O_k K_k^2 x].
+
+        ``O_k`` is the origin rotation and ``K_k`` the cross-product matrix of the axis, so that
+        by Rodrigues ``O_k R(a_k, q) x = y0 + sin(q) y1 + (1 - cos(q)) y2``. The four legs sit
+        in one block-diagonal matrix: a (n, 12) array of leg vectors times it is a single GEMM.
+        Output columns are ordered (term, leg, xyz).
+        """
+        a = self.joint_axes
+        k = np.zeros((NUM_LEGS, JOINTS_PER_LEG, 3, 3))
+        k[..., 0, 1], k[..., 0, 2] = -a[..., 2], a[..., 1]
+        k[..., 1, 0], k[..., 1, 2] = a[..., 2], -a[..., 0]
+        k[..., 2, 0], k[..., 2, 1] = -a[..., 1], a[..., 0]
+        rot = self.joint_origins[..., :3, :3]
+        terms = np.stack([rot, rot @ k, rot @ k @ k], axis=2)  # (leg, joint, term, 3, 3)
+        maps = np.zeros((JOINTS_PER_LEG, NUM_LEGS, 3, 3, NUM_LEGS, 3))  # (k, l, j, m, l, i)
+        for leg in range(NUM_LEGS):
+            # maps[k, leg, j, m, leg, i] = terms[leg, k, m, i, j]
+            maps[:, leg, :, :, leg, :] = terms[leg].transpose(0, 3, 1, 2)
+        return _frozen(maps.reshape(JOINTS_PER_LEG, 3 * NUM_LEGS, 9 * NUM_LEGS))
+
+    @cached_property
+    def _translations(self) -> np.ndarray:
+        """Shape (3, 4, 3): origin translation of joint k of each leg [m], joint-major."""
+        return _frozen(np.ascontiguousarray(self.joint_origins[:, :, :3, 3].transpose(1, 0, 2)))
+
+
+def _check_leg_array(name: str, value: object) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape[-2:] != (NUM_LEGS, JOINTS_PER_LEG):
+        raise KinematicsError(f"{name} must have shape (..., 4, 3), got {array.shape}")
+    return array
+
+
+def _chain_pass(
+    chains: LegChains, q: np.ndarray, *, jacobian: bool = False, origins: bool = False
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Foot, Jacobian and joint origins by one recursion from the foot up to the body.
+
+    The foot point starts in the frame of joint 2 and is carried up one joint at a time,
+    ``x <- O_k R(a_k, q_k) x + t_k``. The Jacobian column of joint k is ``a_k x x_k`` taken in
+    joint k's frame (``x_k`` the foot there) and carried up as a vector; joint k's origin is the
+    point ``t_k`` carried up from joint k-1's frame. All rows ride along in the same GEMM per
+    joint (see ``LegChains._joint_maps``); ``O R (a x x) = cos * (O K x) + sin * (O K^2 x)``
+    reuses the products of the foot row.
+
+    Args:
+        q: joint angles, shape (..., 4, 3) [rad].
+
+    Returns:
+        ``(foot, jac, joint_origins)``: foot (..., 4, 3) [m]; jac (..., 4, 3, 3) [m/rad] with
+        ``jac[..., leg, k, :]`` = d foot / d q_k (or None); joint origins (..., 4, 3, 3) [m],
+        ``[..., leg, k, :]`` (or None). All in the body frame.
+    """
+    batch = q.shape[:-2]
+    count = math.prod(batch)
+    q = q.reshape(count, NUM_LEGS, JOINTS_PER_LEG)
+    sin = np.sin(q)[..., None]  # (B, 4, 3, 1)
+    cos = np.cos(q)[..., None]
+    one_minus_cos = 1.0 - cos
+    maps = chains._joint_maps
+    trans = chains._translations  # (joint, leg, xyz)
+    rows = 1 + jacobian * JOINTS_PER_LEG + origins * (JOINTS_PER_LEG - 1)
+    x = np.empty((rows, count, NUM_LEGS, 3))  # row 0: the foot; then vectors and points
+    x[0] = chains.foot_offset
+    used = 1
+    points = [0]
+    jac_rows = [0] * JOINTS_PER_LEG
+    origin_rows = [0] * JOINTS_PER_LEG
+    for k in (2, 1, 0):
+        if origins and k < JOINTS_PER_LEG - 1:
+            x[used] = trans[k + 1]  # origin of joint k+1, in joint k's frame
+            origin_rows[k + 1] = used
+            points.append(used)
+            used += 1
+        y = (x[:used].reshape(used * count, 3 * NUM_LEGS) @ maps[k]).reshape(
+            used, count, 3, NUM_LEGS, 3
+        )
+        s, c, omc = sin[:, :, k], cos[:, :, k], one_minus_cos[:, :, k]  # (B, 4, 1)
+        if jacobian:
+            column = c * y[0, :, 1]
+            column += s * y[0, :, 2]
+        out = x[:used]
+        np.multiply(y[:, :, 1], s, out=out)
+        out += omc * y[:, :, 2]
+        out += y[:, :, 0]
+        for row in points:
+            x[row] += trans[k]
+        if jacobian:
+            x[used] = column
+            jac_rows[k] = used
+            used += 1
+    foot = x[0].reshape(batch + (NUM_LEGS, 3))
+    jac = None
+    if jacobian:
+        jac = np.stack([x[r] for r in jac_rows], axis=-2).reshape(batch + (NUM_LEGS, 3, 3))
+    joints = None
+    if origins:
+        origin_0 = np.broadcast_to(trans[0], (count, NUM_LEGS, 3))
+        joints = np.stack([origin_0, x[origin_rows[1]], x[origin_rows[2]]], axis=-2)
+        joints = joints.reshape(batch + (NUM_LEGS, 3, 3))
+    return foot, jac, joints
+
+
+def forward_kinematics(chains: LegChains, q: np.ndarray) -> np.ndarray:
+    """Foot positions in the body frame.
+
+    Args:
+        chains: leg geometry.
+        q: joint angles, shape (..., 4, 3) [rad].
+
+    Returns:
+        Foot points, shape (..., 4, 3) [m], body frame.
+    """
+    return _chain_pass(chains, _check_leg_array("q", q))[0]
+
+
+def joint_positions(chains: LegChains, q: np.ndarray) -> np.ndarray:
+    """Joint origins and foot of every leg, for drawing.
+
+    Args:
+        chains: leg geometry.
+        q: joint angles, shape (..., 4, 3) [rad].
+
+    Returns:
+        Shape (..., 4, 4, 3) [m], body frame: joints 0, 1, 2 then the foot.
+    """
+    foot, _, origins = _chain_pass(chains, _check_leg_array("q", q), origins=True)
+    return np.concatenate([origins, foot[..., None, :]], axis=-2)
+
+
+@dataclass(frozen=True, eq=False)
+class IKResult:
+    """Joint angles solving foot targets, with per-leg feasibility flags."""
+
+    q: np.ndarray
+    """Shape (..., 4, 3): joint angles [rad]; always finite, the closest solution when a target
+    is out of reach, wrapped to within pi of the centre of each joint's range."""
+
+    reachable: np.ndarray
+    """Shape (..., 4): True when the foot reaches the target (residual < 1e-6 m)."""
+
+    within_limits: np.ndarray
+    """Shape (..., 4): True when all three joint angles lie within their limits."""
+
+    residual: np.ndarray
+    """Shape (..., 4): distance between the solved foot and the target [m]."""
+
+    targets: np.ndarray = field(repr=False)
+    """Shape (..., 4, 3): the requested foot positions [m], body frame."""
+
+    chains: LegChains = field(repr=False)
+    """Geometry the result was solved for (used by :meth:`describe_failures`)."""
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Shape (..., 4): reachable and within the joint limits."""
+        return self.reachable & self.within_limits
+
+    def describe_failures(self, joint_names: Sequence[Sequence[str]] | None = None) -> list[str]:
+        """One message per problem, for a single-robot result (batch shape ()).
+
+        Args:
+            joint_names: optional (4, 3) joint names shown instead of the generic labels
+                ("abduction", "hip", "knee").
+
+        Returns:
+            Messages such as ``"RF: target out of reach (0.452 m from the hip, max 0.400 m)"``
+            or ``"LH: knee joint 2.91 rad outside [-2.70, -0.92]"``; empty when all is well.
+        """
+        if self.q.shape != (NUM_LEGS, JOINTS_PER_LEG):
+            raise KinematicsError(
+                f"describe_failures needs a single-robot result, got q of shape {self.q.shape}"
+            )
+        chains = self.chains
+        hips = chains.hip_positions
+        feet = forward_kinematics(chains, self.q)
+        messages = []
+        for leg, name in enumerate(LEG_NAMES):
+            if not self.reachable[leg]:
+                distance = float(np.linalg.norm(self.targets[leg] - hips[leg]))
+                achieved = float(np.linalg.norm(feet[leg] - hips[leg]))
+                if distance > achieved:
+                    messages.append(
+                        f"{name}: target out of reach ({distance:.3f} m from the hip, "
+                        f"max {chains.max_hip_distance[leg]:.3f} m)"
+                    )
+                else:
+                    messages.append(
+                        f"{name}: target too close to the hip ({distance:.3f} m from the hip, "
+                        f"{self.residual[leg]:.3f} m from the nearest reachable point)"
+                    )
+            for joint in range(JOINTS_PER_LEG):
+                value = self.q[leg, joint]
+                lo, hi = chains.lower[leg, joint], chains.upper[leg, joint]
+                if lo <= value <= hi:
+                    continue
+                label = (
+                    f"joint {joint_names[leg][joint]}"
+                    if joint_names is not None
+                    else f"{JOINT_LABELS[joint]} joint"
+                )
+                messages.append(f"{name}: {label} {value:.2f} rad outside [{lo:.2f}, {hi:.2f}]")
+        return messages
+
+
+class LegIKSolver(abc.ABC):
+    """Inverse kinematics of the four legs: foot targets in the body frame -> joint angles."""
+
+    def __init__(self, chains: LegChains) -> None:
+        if not isinstance(chains, LegChains):
+            raise KinematicsError(f"expected LegChains, got {type(chains).__name__}")
+        self._chains = chains
+        self._centre = _wrap_centres(chains.lower, chains.upper)
+
+    @property
+    def chains(self) -> LegChains:
+        """The leg geometry this solver was built for."""
+        return self._chains
+
+    @abc.abstractmethod
+    def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
+        """Joint angles putting each foot on its target.
+
+        Args:
+            targets: foot positions, shape (..., 4, 3) [m], body frame.
+            q_seed: optional joint angles (..., 4, 3) [rad] to start from (numeric solvers
+                use it as a warm start, the closed form ignores it).
+
+        Returns:
+            The solution with reachability and joint-limit flags; never NaN.
+        """
+
+    def _wrap(self, q: np.ndarray) -> np.ndarray:
+        """Shift each angle by multiples of 2 pi to within pi of its range centre [rad]."""
+        return np.mod(q - (self._centre - math.pi), _TWO_PI) + (self._centre - math.pi)
+
+    def _within_limits(self, q_wrapped: np.ndarray) -> np.ndarray:
+        return ((q_wrapped >= self._chains.lower) & (q_wrapped <= self._chains.upper)).all(axis=-1)
+
+
+def _check_targets(targets: object) -> np.ndarray:
+    array = _check_leg_array("targets", targets)
+    if not np.isfinite(array).all():
+        raise KinematicsError("foot targets contain NaN or infinite values")
+    return array
+
+
+def _forward_knee_possible(lower: np.ndarray, upper: np.ndarray, start: np.ndarray) -> bool:
+    """Whether any leg's knee limits admit a forward-knee angle.
+
+    Forward knees have ``q2`` in the open interval ``(start, start + pi)`` modulo 2 pi. A leg
+    whose knee limits miss it never gets a valid forward knee, so the backward knee is always
+    the answer and the forward candidate need not be computed. Continuous knees accept both
+    branches, and then the backward knee wins too.
+
+    Args:
+        lower, upper: knee limits, shape (4,) [rad].
+        start: lower end of each leg's forward-knee interval, shape (4,) [rad].
+    """
+    for lo, hi, begin in zip(lower, upper, start, strict=True):
+        finite = math.isfinite(lo), math.isfinite(hi)
+        if not any(finite):
+            continue
+        if not all(finite):
+            return True
+        shift = math.floor((lo - begin - math.pi) / _TWO_PI)
+        for k in range(shift, shift + 3):
+            begin_k = begin + k * _TWO_PI
+            if begin_k < hi and begin_k + math.pi > lo:
+                return True
+    return False
+
+
+class ClosedFormLegIK(LegIKSolver):
+    """Analytic IK for the standard layout (abduction about x, then hip and knee about y).
+
+    Derivation, per leg, with ``t_k`` the origin translations, ``f`` the foot offset and
+    ``s_k = +-1`` the axis signs. Rotations about y keep the y coordinate, so in the frame after
+    the abduction joint the foot lies in the plane ``y = d = t1_y + t2_y + f_y`` (the leg plane's
+    lateral offset). With ``r = target - t0``, the abduction rotation maps ``(d, v_z)`` onto
+    ``(r_y, r_z)``: ``v_z = -+sqrt(r_y^2 + r_z^2 - d^2)`` and
+    ``q0 = s0 (atan2(r_z, r_y) - atan2(v_z, d))``. In the sagittal (x, z) plane the thigh
+    ``a = (t2_x, t2_z)`` and the shank ``b = (f_x, f_z)`` must reach
+    ``w = (r_x - t1_x, v_z - t1_z)`` from the hip pitch joint. With ``psi(.) = atan2(z, x)``
+    and ``Ry(theta)`` turning ``psi`` into ``psi - theta``, the law of cosines gives
+    ``cos(alpha) = (|w|^2 - |a|^2 - |b|^2) / (2 |a| |b|)``, the knee
+    ``s2 q2 = psi_b - psi_a + sigma alpha`` and the hip
+    ``s1 q1 = psi_a - psi_w - sigma gamma`` where ``gamma`` is the angle between the thigh and
+    the hip-foot line, ``cos(gamma) = (|a| + |b| cos(alpha)) / |u|``, ``|u|^2 = |a|^2 + |b|^2
+    + 2 |a| |b| cos(alpha)``.
+
+    Branch rule. ``sigma = -1`` puts the knee behind the hip-foot line (the knee points
+    backward) for every leg; ``v_z < 0`` puts the foot below the abduction axis. The candidates
+    are tried in the order (foot below, knee backward), (below, forward), (above, backward),
+    (above, forward); each leg takes the first one within all its joint limits, or the first
+    candidate when none is. So the limits choose the branch when they can, and otherwise
+    (continuous joints, or no valid branch) the knee points backward with the foot below. The
+    later candidates are only computed when a leg needs them (and a forward knee only when
+    the knee limits allow one), so the usual case costs one evaluation.
+
+    Out of reach, ``cos(alpha)`` is limited to [-1, 1] and ``v_z`` to 0 inside the abduction
+    cylinder ``r_y^2 + r_z^2 < d^2``: the leg stretches (or folds) toward the target in the leg
+    plane through it. That is the closest point of that plane; the true closest point in 3-D
+    can be slightly closer (a few mm for a target 0.2 m out of reach; :class:`NumericLegIK`
+    finds it). The result is flagged ``reachable=False`` with its true residual; q stays finite.
+
+    Speed: one code path for one robot and for batches (one robot is B = 1): leg-major (4, B)
+    arrays, in blocks of ``_CHUNK_ROBOTS`` robots for large batches.
+    """
+
+    def __init__(self, chains: LegChains) -> None:
+        super().__init__(chains)
+        if not chains.is_standard_layout:
+            raise KinematicsError(
+                "ClosedFormLegIK needs the standard layout (identity joint origin rotations, "
+                "abduction axis +-x, hip and knee axes +-y); use NumericLegIK"
+            )
+        t = chains.joint_origins[:, :, :3, 3]
+        f = chains.foot_offset
+        axes = chains.joint_axes
+        s0, s1, s2 = np.sign(axes[:, 0, 0]), np.sign(axes[:, 1, 1]), np.sign(axes[:, 2, 1])
+        thigh = np.hypot(t[:, 2, 0], t[:, 2, 2])
+        shank = np.hypot(f[:, 0], f[:, 2])
+        for leg in range(NUM_LEGS):
+            for length, part in ((thigh[leg], "thigh"), (shank[leg], "shank")):
+                if length < 1e-9:
+                    raise KinematicsError(
+                        f"{LEG_NAMES[leg]}: {part} has zero length in the leg plane"
+                    )
+        psi_a = np.arctan2(t[:, 2, 2], t[:, 2, 0])
+        psi_b = np.arctan2(f[:, 2], f[:, 0])
+        d = t[:, 1, 1] + t[:, 2, 1] + f[:, 1]
+        q2_base = s2 * (psi_b - psi_a)
+        self._candidates = [(True, -1.0), (True, 1.0), (False, -1.0), (False, 1.0)]
+        forward_start = np.where(s2 > 0, q2_base, q2_base - math.pi)
+        if not _forward_knee_possible(chains.lower[:, 2], chains.upper[:, 2], forward_start):
+            self._candidates = [c for c in self._candidates if c[1] < 0]
+
+        # Everything that depends on the geometry only, leg-major: the work arrays of
+        # _solve_candidate have shape (4, B), so these (4, 1) constants broadcast along the long
+        # batch axis (numpy's inner loop then runs over B, not over 4 legs) and match the work
+        # arrays exactly for a single robot. Arrays rather than Python floats also spare the
+        # scalar conversion on every call.
+        def column(values: np.ndarray | float) -> np.ndarray:
+            return np.ascontiguousarray(np.broadcast_to(values, (NUM_LEGS,))).reshape(-1, 1)
+
+        self._t0 = np.ascontiguousarray(t[:, 0].T[:, :, None])  # (3, 4, 1)
+        self._t1x, self._t1z = column(t[:, 1, 0]), column(t[:, 1, 2])
+        self._d, self._d2, self._abs_d = column(d), column(d * d), column(np.abs(d))
+        self._s0, self._minus_s1, self._s2 = column(s0), column(-s1), column(s2)
+        self._s1_psi_a, self._q2_base = column(s1 * psi_a), column(q2_base)
+        self._thigh, self._shank = column(thigh), column(shank)
+        self._len_sum2 = column(thigh**2 + shank**2)
+        self._len_prod2 = column(2.0 * thigh * shank)
+        self._inv_len_prod2 = 1.0 / self._len_prod2
+        self._zero, self._one, self._minus_one = column(0.0), column(1.0), column(-1.0)
+        self._tiny = column(1e-300)
+        # Per knee branch sigma: (s2 sigma, -s1 sigma), the signs of alpha in q2 and gamma in q1.
+        self._branch_signs = {
+            sigma: (column(s2 * sigma), column(-s1 * sigma)) for sigma in (-1.0, 1.0)
+        }
+        # (3, 4, 1) for the (3, 4, B) joint array.
+        self._centre_t = np.ascontiguousarray(self._centre.T[:, :, None])
+        self._lower_t = np.ascontiguousarray(chains.lower.T[:, :, None])
+        self._upper_t = np.ascontiguousarray(chains.upper.T[:, :, None])
+
+    def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
+        """Closed-form solution; ``q_seed`` is ignored. See the class docstring."""
+        targets = np.asarray(targets, dtype=float)
+        shape = targets.shape
+        if shape[-2:] != (NUM_LEGS, 3):
+            raise KinematicsError(f"targets must have shape (..., 4, 3), got {shape}")
+        flat = targets.reshape(-1, NUM_LEGS, 3)
+        if len(flat) <= _CHUNK_ROBOTS:
+            _check_targets(flat)
+            q, within, residual = self._solve_block(flat)
+        else:
+            _check_targets(flat)
+            # Blocks of _CHUNK_ROBOTS keep the ~40 temporaries small and cached.
+            q = np.empty(flat.shape)
+            within = np.empty(flat.shape[:-1], dtype=bool)
+            residual = np.empty(flat.shape[:-1])
+            for start in range(0, len(flat), _CHUNK_ROBOTS):
+                block = slice(start, start + _CHUNK_ROBOTS)
+                q[block], within[block], residual[block] = self._solve_block(flat[block])
+        return IKResult(
+            q=q.reshape(shape),
+            reachable=(residual < REACH_TOLERANCE).reshape(shape[:-1]),
+            within_limits=within.reshape(shape[:-1]),
+            residual=residual.reshape(shape[:-1]),
+            targets=targets,
+            chains=self._chains,
+        )
+
+    def _solve_block(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Candidates in order of preference for targets (B, 4, 3); see the class docstring."""
+        below, sigma = self._candidates[0]
+        q, within, residual = self._solve_candidate(targets, below, sigma)
+        for below, sigma in self._candidates[1:]:
+            if within.all():
+                break
+            # Only the robots with a leg still outside its limits try the next candidate.
+            rows = np.flatnonzero(~within.all(axis=1))
+            q_c, within_c, residual_c = self._solve_candidate(targets[rows], below, sigma)
+            take = within_c & ~within[rows]
+            q[rows] = np.where(take[..., None], q_c, q[rows])
+            residual[rows] = np.where(take, residual_c, residual[rows])
+            within[rows] |= take
+        return q, within, residual
+
+    def _solve_candidate(
+        self, targets: np.ndarray, below: bool, sigma: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One branch for targets (B, 4, 3): foot below/above the abduction axis, knee
+        sigma = -1 (backward) or +1 (forward).
+
+        Works leg-major on contiguous (4, B) arrays (and a (3, 4, B) joint array): per-leg
+        constants then broadcast along the long axis, which is several times faster for big
+        batches than broadcasting over a short last axis of 4 legs.
+
+        Returns ``(q, within_limits, residual)`` of shapes (B, 4, 3), (B, 4), (B, 4).
+        """
+        rx, ry, rz = np.subtract(targets.transpose(2, 1, 0), self._t0, order="C")
+        ryz2 = ry * ry
+        ryz2 += rz * rz
+        vz = np.maximum(ryz2 - self._d2, self._zero)
+        np.sqrt(vz, out=vz)
+        if below:
+            np.negative(vz, out=vz)
+        joints = np.empty((JOINTS_PER_LEG,) + rx.shape)
+        # q0 = s0 (angle of r_yz - angle of (d, v_z)); wrapped below.
+        np.subtract(np.arctan2(rz, ry), np.arctan2(vz, self._d), out=joints[0])
+        joints[0] *= self._s0
+        wx = rx - self._t1x
+        wz = vz - self._t1z
+        dist2 = wx * wx
+        dist2 += wz * wz
+        cos_knee = (dist2 - self._len_sum2) * self._inv_len_prod2
+        np.maximum(cos_knee, self._minus_one, out=cos_knee)
+        np.minimum(cos_knee, self._one, out=cos_knee)
+        # |u|: hip-pitch-to-foot distance the thigh and shank span at this knee angle (kept
+        # off 0 so that the angle below stays finite for a target on the hip pitch axis).
+        span = self._len_prod2 * cos_knee
+        span += self._len_sum2
+        np.maximum(span, self._tiny, out=span)
+        np.sqrt(span, out=span)
+        knee_sign, hip_sign = self._branch_signs[sigma]
+        # q2 = s2 (psi_b - psi_a + sigma alpha), alpha = acos(cos_knee) in [0, pi].
+        np.multiply(np.arccos(cos_knee), knee_sign, out=joints[2])
+        joints[2] += self._q2_base
+        # q1 = s1 (psi_a - psi_w - sigma gamma), gamma = angle between thigh and hip-foot line.
+        cos_gamma = self._shank * cos_knee
+        cos_gamma += self._thigh
+        cos_gamma /= span
+        np.minimum(cos_gamma, self._one, out=cos_gamma)
+        np.maximum(cos_gamma, self._minus_one, out=cos_gamma)
+        np.multiply(np.arctan2(wz, wx), self._minus_s1, out=joints[1])
+        joints[1] += hip_sign * np.arccos(cos_gamma)
+        joints[1] += self._s1_psi_a
+        # Shift by whole turns to within pi of each range centre, then check the limits.
+        joints -= self._centre_t
+        turns = joints * _INV_TWO_PI
+        np.rint(turns, out=turns)
+        turns *= _TWO_PI
+        joints -= turns
+        joints += self._centre_t
+        ok = joints >= self._lower_t
+        ok &= joints <= self._upper_t
+        within = ok[0] & ok[1] & ok[2]
+        # Distance to the target: the lateral gap (inside the abduction cylinder) and the
+        # sagittal gap (|w| beyond what thigh and shank can span), squared and summed.
+        lateral = np.sqrt(ryz2)
+        np.subtract(self._abs_d, lateral, out=lateral)
+        np.maximum(lateral, self._zero, out=lateral)
+        lateral *= lateral
+        sagittal = np.sqrt(dist2)
+        sagittal -= span
+        sagittal *= sagittal
+        lateral += sagittal
+        np.sqrt(lateral, out=lateral)
+        return np.ascontiguousarray(joints.transpose(2, 1, 0)), within.T, lateral.T
+
+
+class NumericLegIK(LegIKSolver):
+    """Damped least squares (Levenberg-Marquardt) IK for any chain of three revolute joints.
+
+    Each iteration evaluates the forward kinematics and the analytic Jacobian (column k =
+    world axis k x (foot - joint k origin)), solves ``(J^T J + lambda^2 I) dq = J^T e`` per leg
+    and accepts the step only if it reduces the error; the damping ``lambda`` [m] shrinks by
+    ``damping_decrease`` on success and grows by ``damping_increase`` on failure. A step is at
+    most ``max_step`` rad (a trust region, not a clip of the result). Legs stop when the residual
+    falls below ``tolerance`` or when the damping exceeds ``max_damping`` (no further progress:
+    the closest point of an unreachable target). All legs of all robots are solved together,
+    for at most ``max_iterations`` iterations.
+
+    Joint limits are not enforced during the iteration; the result is wrapped to within pi of
+    each range centre and flagged ``within_limits``. The branch found is the one the seed leads
+    to: warm-start from the previous solution (``q_seed``) for continuity.
+    """
+
+    def __init__(
+        self,
+        chains: LegChains,
+        *,
+        max_iterations: int = 60,
+        tolerance: float = 1e-10,
+        initial_damping: float = 1e-2,
+        damping_decrease: float = 0.3,
+        damping_increase: float = 5.0,
+        max_damping: float = 1e2,
+        max_step: float = 0.5,
+        q_default: np.ndarray | None = None,
+    ) -> None:
+        """Args:
+        chains: leg geometry.
+        max_iterations: iteration cap per solve.
+        tolerance: residual below which a leg is converged [m].
+        initial_damping: starting lambda [m].
+        damping_decrease: factor applied to lambda after an accepted step (< 1).
+        damping_increase: factor applied to lambda after a rejected step (> 1).
+        max_damping: lambda above which a leg is considered stalled [m].
+        max_step: largest joint step per iteration (infinity norm) [rad].
+        q_default: seed (4, 3) [rad] used when ``solve`` gets no ``q_seed``; by default
+            the centre of each joint range with the knee bent backward.
+        """
+        super().__init__(chains)
+        if max_iterations < 1:
+            raise KinematicsError(f"max_iterations must be >= 1, got {max_iterations}")
+        for name, value in (
+            ("tolerance", tolerance),
+            ("initial_damping", initial_damping),
+            ("max_damping", max_damping),
+            ("max_step", max_step),
+        ):
+            if not (math.isfinite(value) and value > 0):
+                raise KinematicsError(f"{name} must be a positive number, got {value}")
+        if not 0 < damping_decrease < 1 < damping_increase:
+            raise KinematicsError("need 0 < damping_decrease < 1 < damping_increase")
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+        self.initial_damping = float(initial_damping)
+        self.damping_decrease = float(damping_decrease)
+        self.damping_increase = float(damping_increase)
+        self.max_damping = float(max_damping)
+        self.max_step = float(max_step)
+        if q_default is None:
+            q_default = self._default_seed()
+        else:
+            q_default = _check_leg_array("q_default", q_default)
+            if q_default.shape != (NUM_LEGS, JOINTS_PER_LEG):
+                raise KinematicsError(f"q_default must have shape (4, 3), got {q_default.shape}")
+        self.q_default = _frozen(np.array(q_default, dtype=float))
+
+    def _default_seed(self) -> np.ndarray:
+        """Range centres, the knee bent 0.6 rad (if continuous) toward a backward knee.
+
+        The straight leg is singular for the radial direction, hence the bend.
+        """
+        q = self._centre.copy()
+        knee_free = ~np.isfinite(self._chains.lower[:, 2]) & ~np.isfinite(self._chains.upper[:, 2])
+        if not knee_free.any():
+            return q
+        best = q.copy()
+        for bend in (0.6, -0.6):
+            trial = q.copy()
+            trial[:, 2] += bend
+            pts = joint_positions(self._chains, trial)
+            hip, knee, foot = pts[:, 1], pts[:, 2], pts[:, 3]
+            # Knee behind the hip-foot line in the sagittal (x, z) plane of the body.
+            line = foot - hip
+            rel = knee - hip
+            behind = line[:, 0] * rel[:, 2] - line[:, 2] * rel[:, 0] < 0
+            pick = knee_free & behind
+            best[pick, 2] = trial[pick, 2]
+        return best
+
+    def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
+        """Iterative solution from ``q_seed`` (or the default seed). See the class docstring."""
+        targets = _check_targets(targets)
+        batch = targets.shape[:-2]
+        if q_seed is None:
+            q = np.broadcast_to(self.q_default, targets.shape).copy()
+        else:
+            q_seed = _check_leg_array("q_seed", q_seed)
+            if not np.isfinite(q_seed).all():
+                raise KinematicsError("q_seed contains NaN or infinite values")
+            try:
+                q = np.broadcast_to(q_seed, targets.shape).copy()
+            except ValueError as exc:
+                raise KinematicsError(
+                    f"q_seed shape {q_seed.shape} does not match targets {targets.shape}"
+                ) from exc
+        chains = self._chains
+        eye = np.eye(3)
+        tol2 = self.tolerance**2
+        foot, jac, _ = _chain_pass(chains, q, jacobian=True)  # jac: (..., 4, joint, xyz)
+        error = targets - foot
+        err2 = np.einsum("...i,...i->...", error, error)
+        damping = np.full(batch + (NUM_LEGS,), self.initial_damping)
+        active = err2 > tol2
+        for _ in range(self.max_iterations):
+            if not active.any():
+                break
+            # jac[..., k, :] is column k of the Jacobian, so J^T J = jac @ jac^T.
+            jtj = jac @ np.swapaxes(jac, -1, -2) + (damping**2)[..., None, None] * eye
+            grad = (jac @ error[..., None])[..., 0]
+            step = np.linalg.solve(jtj, grad[..., None])[..., 0]
+            biggest = np.abs(step).max(axis=-1)
+            step *= np.minimum(1.0, self.max_step / np.maximum(biggest, 1e-300))[..., None]
+            q_try = q + step * active[..., None]
+            foot_t, jac_t, _ = _chain_pass(chains, q_try, jacobian=True)
+            error_t = targets - foot_t
+            err2_t = np.einsum("...i,...i->...", error_t, error_t)
+            # Accept only real progress (guards against endless rounding-level "improvements").
+            accept = active & (err2_t < err2 * (1.0 - 1e-12))
+            acc3 = accept[..., None]
+            q = np.where(acc3, q_try, q)
+            error = np.where(acc3, error_t, error)
+            err2 = np.where(accept, err2_t, err2)
+            jac = np.where(accept[..., None, None], jac_t, jac)
+            damping = np.where(
+                accept,
+                damping * self.damping_decrease,
+                np.where(active, damping * self.damping_increase, damping),
+            )
+            active = active & (err2 > tol2) & (damping <= self.max_damping)
+        q = self._wrap(q)
+        residual = np.sqrt(err2)
+        return IKResult(
+            q=q,
+            reachable=residual < REACH_TOLERANCE,
+            within_limits=self._within_limits(q),
+            residual=residual,
+            targets=targets,
+            chains=chains,
+        )
+
+
+def make_leg_ik(chains: LegChains) -> LegIKSolver:
+    """The closed form for the standard layout, else the numeric solver."""
+    if chains.is_standard_layout:
+        try:
+            return ClosedFormLegIK(chains)
+        except KinematicsError:
+            pass  # degenerate sagittal geometry: the numeric solver still works
+    return NumericLegIK(chains)
