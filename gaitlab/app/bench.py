@@ -1,0 +1,70 @@
+"""``gaitlab bench``: speed figures, printed as one JSON object.
+
+Benchmarks print numbers; no test asserts on them. Each figure is the median over many
+individually timed ticks (``time.perf_counter``), after a warm-up.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+from gaitlab.core.params import GaitParams
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.model import RobotModel
+
+__all__ = ["bench_generator", "run_bench"]
+
+BATCH_SIZE = 4096
+
+
+def _median_seconds(fn: Callable[[], object], repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        fn()
+    samples = []
+    clock = time.perf_counter
+    for _ in range(repeats):
+        t0 = clock()
+        fn()
+        samples.append(clock() - t0)
+    return statistics.median(samples)
+
+
+def bench_generator(model: RobotModel, *, quick: bool = False) -> dict[str, float | int]:
+    """Per-tick cost of CPG + mapping + IK for one robot and for a batch of 4096."""
+    params = GaitParams()
+    single = GaitGenerator(model, params)
+    n1 = 300 if quick else 5000
+    tick = _median_seconds(single.step, n1, n1 // 10)
+
+    # The stages on their own, to show where the time goes.
+    coeffs = single.prepared
+    net = single.network
+    phase = net.phase
+    feet = coeffs.trajectory.feet(phase)
+    cpg = _median_seconds(lambda: net.step(single.dt, coeffs.cpg), n1, n1 // 10)
+    mapping = _median_seconds(lambda: coeffs.trajectory.feet(phase), n1, n1 // 10)
+    ik = _median_seconds(lambda: model.ik.solve(feet), n1, n1 // 10)
+
+    batch = GaitGenerator(model, params, num_robots=BATCH_SIZE, initial="random", seed=0)
+    nb = 10 if quick else 200
+    batch_tick = _median_seconds(batch.step, nb, max(2, nb // 10))
+    return {
+        "robot": model.name,
+        "tick_us": round(tick * 1e6, 2),
+        "cpg_us": round(cpg * 1e6, 2),
+        "mapping_us": round(mapping * 1e6, 2),
+        "ik_us": round(ik * 1e6, 2),
+        "cpg_substeps": net.last_substeps,
+        "batch_size": BATCH_SIZE,
+        "batch_tick_ms": round(batch_tick * 1e3, 3),
+        "batch_ns_per_robot": round(batch_tick / BATCH_SIZE * 1e9, 1),
+        "ticks_timed": n1,
+        "batch_ticks_timed": nb,
+    }
+
+
+def run_bench(model: RobotModel, *, quick: bool = False) -> dict[str, float | int | str]:
+    """All benchmark figures."""
+    return dict(bench_generator(model, quick=quick))

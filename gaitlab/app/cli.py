@@ -1,0 +1,177 @@
+"""The ``gaitlab`` command line.
+
+Every expected failure (unknown preset or parameter, value out of range, unusable URDF, bad
+file) exits with status 2 and one line ``gaitlab: error: ...``, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from gaitlab import __version__
+from gaitlab.core.params import PARAM_SPECS, GaitParams, parse_assignment
+from gaitlab.errors import GaitlabError
+
+__all__ = ["build_parser", "main"]
+
+EXIT_USAGE = 2
+
+
+def _parameter_table() -> str:
+    lines = ["parameters (NAME=VALUE, display units):"]
+    for s in PARAM_SPECS:
+        if s.kind == "float":
+            rng = f"[{s.display_low:g}, {s.display_high:g}] {s.shown_unit}".rstrip()
+            default = f"{s.to_display(s.default):.6g}"
+        elif s.kind == "offsets":
+            rng, default = "4 values, deg", "-"
+        else:
+            rng, default = "|".join(str(c) for c in s.choices), str(s.default)
+        lines.append(f"  {s.name:15s} {rng:28s} default {default}")
+    return "\n".join(lines)
+
+
+def _add_robot_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--robot",
+        default="a1",
+        metavar="NAME|PATH",
+        help="built-in robot (a1, aliengo, mini_cheetah; default a1) or a URDF file",
+    )
+    p.add_argument(
+        "--preset",
+        default="trot",
+        metavar="NAME|PATH",
+        help="preset name (walk, trot, pace, gallop, or your own) or a preset .json file "
+        "(default trot)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override one parameter on top of the preset (repeatable); see the table below",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gaitlab",
+        description="Interactive CPG gait tuning for quadruped robots (Danilov & Diane 2022).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"gaitlab {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    trace = sub.add_parser(
+        "trace",
+        help="run the gait generator without physics and write a CSV table",
+        description="Run CPG + mapping + IK without physics; write one CSV row per tick: t, "
+        "phase_RF..phase_LH (rad), foot_RF_x..foot_LH_z (m, body frame), q_RF_0..q_LH_2 "
+        "(rad, URDF convention), ok_RF..ok_LH.",
+        epilog=_parameter_table(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_robot_args(trace)
+    trace.add_argument("--seconds", type=float, default=5.0, help="duration in s (default 5)")
+    trace.add_argument("--rate", type=float, default=300.0, help="control rate in Hz (default 300)")
+    trace.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="output file")
+
+    bench = sub.add_parser(
+        "bench",
+        help="print speed figures as JSON",
+        description="Time the generator (CPG + mapping + IK) for one robot and a batch of 4096; "
+        "print one JSON object.",
+    )
+    bench.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+
+    presets = sub.add_parser("presets", help="list the available presets")
+    presets.add_argument("--show", metavar="NAME", help="print one preset's file")
+    return parser
+
+
+def _resolve_params(preset: str, overrides: Sequence[str]) -> GaitParams:
+    from gaitlab.robot.presets import PresetLibrary
+
+    params = PresetLibrary().resolve(preset).params
+    changes = dict(parse_assignment(text) for text in overrides)
+    if "phase_offsets" in changes and "gait" not in changes:
+        changes["gait"] = "custom"
+    return params.replace(**changes)
+
+
+def _cmd_trace(args: argparse.Namespace) -> int:
+    from gaitlab.app.trace import run_trace, write_trace_csv
+    from gaitlab.robot.catalog import load_robot
+
+    if not args.seconds > 0 or not args.rate > 0:
+        raise GaitlabError("--seconds and --rate must be positive")
+    if args.seconds * args.rate > 10_000_000:
+        raise GaitlabError("--seconds x --rate is over 10 million ticks; trace a shorter span")
+    params = _resolve_params(args.preset, args.overrides)
+    model = load_robot(args.robot)
+    model.check_body_height(params.body_height)
+    result = run_trace(model, params, seconds=args.seconds, rate=args.rate)
+    write_trace_csv(args.out, result)
+    print(f"wrote {len(result.table)} ticks of {params.gait} on {model.name} to {args.out}")
+    if result.failed_ticks:
+        print(
+            f"warning: {result.failed_ticks} ticks had unreachable foot targets or joint-limit "
+            f"violations (ok_* columns are 0 there); first: {'; '.join(result.failures)}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from gaitlab.app.bench import run_bench
+    from gaitlab.robot.catalog import load_robot
+
+    print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick)))
+    return 0
+
+
+def _cmd_presets(args: argparse.Namespace) -> int:
+    from gaitlab.robot.presets import PresetLibrary, preset_to_json
+
+    lib = PresetLibrary()
+    if args.show:
+        print(preset_to_json(lib.resolve(args.show)), end="")
+        return 0
+    for name in lib.names():
+        where = "bundled" if lib.is_bundled(name) else "user"
+        try:
+            desc = lib.load(name).description
+        except GaitlabError as exc:
+            desc = f"(invalid: {exc})"
+        print(f"{name:16s} {where:8s} {desc}")
+    print(f"user presets: {lib.user_dir}")
+    return 0
+
+
+_COMMANDS = {"trace": _cmd_trace, "bench": _cmd_bench, "presets": _cmd_presets}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return _COMMANDS[args.command](args)
+    except GaitlabError as exc:
+        print(f"gaitlab: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,266 @@
+"""The gait generator: CPG network -> mapping function -> leg IK, for one robot model.
+
+This is the paper's Fig. 2 as one object. It owns the oscillator state, the current parameters
+(one :class:`GaitParams` per robot) and the last joint solution (the warm start of a numerical
+IK). A batch of N robots shares one robot model; each robot has its own parameters.
+
+Parameter changes are atomic: :meth:`GaitGenerator.set_params` validates and precomputes
+everything first and swaps it in only when all of it succeeded, so a bad value changes nothing.
+They never reset the oscillators: a gait switch or a frequency change continues smoothly from the
+current state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaitlab.core.cpg import CPGCoefficients, HopfNetwork
+from gaitlab.core.gaits import gait_offsets
+from gaitlab.core.legs import NUM_LEGS
+from gaitlab.core.params import GaitParams
+from gaitlab.core.trajectory import FootTrajectory
+from gaitlab.errors import ParameterError
+from gaitlab.robot.model import RobotModel
+
+__all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams"]
+
+DEFAULT_CONTROL_RATE = 300.0
+"""Control rate of the paper's simulations [Hz]."""
+
+
+@dataclass(frozen=True)
+class GaitSample:
+    """The generator's output for one tick, N robots."""
+
+    t: float
+    """Generator time at the end of the tick [s]."""
+    phase: np.ndarray
+    """(N, 4): oscillator phases [rad]; stance < 0 <= swing."""
+    feet: np.ndarray
+    """(N, 4, 3): commanded foot positions in the body frame [m]."""
+    q: np.ndarray
+    """(N, 4, 3): joint angles [rad], URDF sign convention, legs RF, LF, RH, LH."""
+    reachable: np.ndarray
+    """(N, 4): the IK reached the foot target."""
+    within_limits: np.ndarray
+    """(N, 4): the solution respects the URDF joint limits."""
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(N,): every leg reachable and within limits."""
+        return np.all(self.reachable & self.within_limits, axis=-1)
+
+
+@dataclass(frozen=True)
+class CyclePreview:
+    """One full gait cycle of every foot, for drawing: sampled uniformly in phase."""
+
+    phase: np.ndarray
+    """(S,): the phase samples [rad], from -π (touch-down) to π."""
+    feet: np.ndarray
+    """(S, 4, 3): foot positions in the body frame [m]."""
+    ok: np.ndarray
+    """(S, 4): reachable and within joint limits."""
+
+
+@dataclass(frozen=True)
+class PreparedParams:
+    """Validated parameters with everything precomputed, ready to swap in between two ticks.
+
+    Built by :meth:`GaitGenerator.prepare` (which raises on bad input), applied by
+    :meth:`GaitGenerator.apply` (which cannot fail): a runner validates in the caller's thread
+    and applies in the control loop, so a change is never half-applied.
+    """
+
+    params: tuple[GaitParams, ...]
+    """One parameter set per robot."""
+    cpg: CPGCoefficients
+    trajectory: FootTrajectory
+
+
+class GaitGenerator:
+    """CPG + mapping + IK for N robots of one model.
+
+    Args:
+        model: the robot (geometry, IK, limits).
+        params: one parameter set for every robot, or a sequence of N.
+        num_robots: N; defaults to ``len(params)`` for a sequence, else 1.
+        dt: default time step of :meth:`step` [s] (1/300 s, the paper's control rate).
+        initial: "pattern" starts the oscillators locked to the gait pattern; "random" from
+            random states (as in the paper's convergence experiments).
+        seed: seed of the random initial state.
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        params: GaitParams | Sequence[GaitParams] | None = None,
+        *,
+        num_robots: int | None = None,
+        dt: float = 1.0 / DEFAULT_CONTROL_RATE,
+        initial: str = "pattern",
+        seed: int | None = None,
+    ) -> None:
+        if not dt > 0:
+            raise ParameterError(f"dt: must be positive, got {dt}")
+        self.model = model
+        self.dt = float(dt)
+        params = GaitParams() if params is None else params
+        if num_robots is None:
+            num_robots = 1 if isinstance(params, GaitParams) else len(params)
+        if num_robots < 1:
+            raise ParameterError(f"num_robots: must be at least 1, got {num_robots}")
+        self.num_robots = int(num_robots)
+        self._coeffs = self.prepare(params)
+        self._t = 0.0
+        self._network = self._initial_network(initial, seed)
+        self._q: np.ndarray | None = None
+
+    # -- parameters -------------------------------------------------------------------------
+
+    @property
+    def params(self) -> tuple[GaitParams, ...]:
+        """The current parameters, one per robot."""
+        return self._coeffs.params
+
+    @property
+    def prepared(self) -> PreparedParams:
+        """The parameters in force, with their precomputed coefficients."""
+        return self._coeffs
+
+    def set_params(self, params: GaitParams | Sequence[GaitParams]) -> None:
+        """Replace the parameters of all robots atomically (the oscillator state is kept).
+
+        Raises:
+            ParameterError, RobotModelError: nothing is changed.
+        """
+        self.apply(self.prepare(params))
+
+    def apply(self, prepared: PreparedParams) -> None:
+        """Swap in parameters built by :meth:`prepare` (never fails, never resets state)."""
+        if not isinstance(prepared, PreparedParams) or len(prepared.params) != self.num_robots:
+            raise ParameterError("apply: expects PreparedParams from this generator's prepare()")
+        self._coeffs = prepared
+
+    def prepare(self, params: GaitParams | Sequence[GaitParams]) -> PreparedParams:
+        """Validate ``params`` (one for all robots, or one per robot) and precompute.
+
+        Raises:
+            ParameterError: wrong count or type.
+            RobotModelError: a body height the robot cannot stand at.
+        """
+        n = self.num_robots
+        if isinstance(params, GaitParams):
+            plist = (params,) * n
+        else:
+            plist = tuple(params)
+            if len(plist) != n or not all(isinstance(p, GaitParams) for p in plist):
+                raise ParameterError(f"params: expected one GaitParams or a sequence of {n}")
+        heights = sorted({p.body_height for p in plist})
+        for h in heights:
+            self.model.check_body_height(h)
+
+        def column(name: str) -> np.ndarray:
+            return np.array([getattr(p, name) for p in plist], dtype=float)
+
+        offsets = np.array([gait_offsets(p.gait, p.phase_offsets) for p in plist])
+        cpg = CPGCoefficients.from_params(
+            omega_sw=column("omega_sw"),
+            beta=column("beta"),
+            alpha=column("alpha"),
+            mu=column("mu"),
+            a=column("a"),
+            eta=column("eta"),
+            offsets=offsets,
+            num_robots=n,
+        )
+        idle = np.array([self.model.neutral_feet(p.body_height) for p in plist])
+        trajectory = FootTrajectory.from_params(
+            stride_length=column("stride_length"),
+            stride_height=column("stride_height"),
+            direction=column("direction"),
+            turn_radius=column("turn_radius"),
+            turn_direction=column("turn_direction"),
+            hip_length=self.model.hip_length_h,
+            foot_width=self.model.foot_width_b,
+            p_idle=idle,
+            num_robots=n,
+        )
+        return PreparedParams(params=plist, cpg=cpg, trajectory=trajectory)
+
+    # -- state ------------------------------------------------------------------------------
+
+    def _initial_network(self, initial: str, seed: int | None) -> HopfNetwork:
+        if initial == "pattern":
+            offsets = np.array([gait_offsets(p.gait, p.phase_offsets) for p in self.params])
+            mu = np.array([p.mu for p in self.params])[:, None]
+            net = HopfNetwork.on_pattern(offsets, num_robots=self.num_robots)
+            return HopfNetwork(net.state * np.sqrt(mu))
+        if initial == "random":
+            return HopfNetwork.random(np.random.default_rng(seed), num_robots=self.num_robots)
+        raise ParameterError(f"initial: expected 'pattern' or 'random', got {initial!r}")
+
+    def reset(self, *, initial: str = "pattern", seed: int | None = None) -> None:
+        """Restart time and oscillators (parameters are kept)."""
+        self._network = self._initial_network(initial, seed)
+        self._t = 0.0
+        self._q = None
+
+    @property
+    def t(self) -> float:
+        """Generator time [s]."""
+        return self._t
+
+    @property
+    def network(self) -> HopfNetwork:
+        """The oscillator network (read its ``phase``, ``state``)."""
+        return self._network
+
+    # -- stepping ---------------------------------------------------------------------------
+
+    def step(self, dt: float | None = None) -> GaitSample:
+        """Advance by ``dt`` (default :attr:`dt`) and return the new targets."""
+        dt = self.dt if dt is None else float(dt)
+        coeffs = self._coeffs
+        phase = self._network.step(dt, coeffs.cpg)
+        self._t += dt
+        return self._solve(phase, coeffs)
+
+    def sample(self) -> GaitSample:
+        """The targets at the current state, without advancing time."""
+        return self._solve(self._network.phase, self._coeffs)
+
+    def _solve(self, phase: np.ndarray, coeffs: PreparedParams) -> GaitSample:
+        feet = coeffs.trajectory.feet(phase)
+        ik = self.model.ik.solve(feet, q_seed=self._q)
+        self._q = ik.q
+        return GaitSample(
+            t=self._t,
+            phase=phase,
+            feet=feet,
+            q=ik.q,
+            reachable=ik.reachable,
+            within_limits=ik.within_limits,
+        )
+
+    def preview_cycle(self, robot: int = 0, samples: int = 96) -> CyclePreview:
+        """One full cycle of every foot of robot ``robot`` under the current parameters."""
+        if not 0 <= robot < self.num_robots:
+            raise ParameterError(f"robot: index {robot} outside 0..{self.num_robots - 1}")
+        if samples < 2:
+            raise ParameterError("samples: need at least 2")
+        traj = self._coeffs.trajectory
+        phase = np.linspace(-np.pi, np.pi, samples)
+        grid = np.repeat(phase[:, None], NUM_LEGS, axis=1)
+        one = FootTrajectory(
+            num_robots=1,
+            stride_vectors=traj.stride_vectors[robot : robot + 1],
+            stride_height=traj.stride_height[robot : robot + 1],
+            p_idle=traj.p_idle[robot : robot + 1],
+        )
+        feet = one.feet(grid)
+        ik = self.model.ik.solve(feet)
+        return CyclePreview(phase=phase, feet=feet, ok=ik.reachable & ik.within_limits)

@@ -1,0 +1,121 @@
+"""The command line as a user runs it: trace export, bench, presets, and clean errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gaitlab.app.cli import main
+from gaitlab.app.trace import trace_columns
+from gaitlab.core.legs import LEG_NAMES
+from gaitlab.robot.catalog import load_robot
+
+
+def gaitlab(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "gaitlab.app.cli", *args], capture_output=True, text=True, cwd=cwd
+    )
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+def test_trace_writes_one_row_per_tick_with_consistent_columns(tmp_path):
+    out = tmp_path / "trot.csv"
+    r = gaitlab("trace", "--preset", "trot", "--seconds", "1", "--rate", "300", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    header, table = read_csv(out)
+    assert header == trace_columns()
+    assert header[:5] == ["t", "phase_RF", "phase_LF", "phase_RH", "phase_LH"]
+    assert header[5:8] == ["foot_RF_x", "foot_RF_y", "foot_RF_z"]
+    assert header[17] == "q_RF_0" and header[28] == "q_LH_2"
+    assert table.shape == (300, len(header))
+    np.testing.assert_allclose(table[:, 0], np.arange(1, 301) / 300)
+    assert np.all(np.abs(table[:, 1:5]) <= math.pi)
+    assert np.all(table[:, 29:33] == 1)
+    # The joint columns reproduce the foot columns through forward kinematics.
+    model = load_robot("a1")
+    q = table[:, 17:29].reshape(-1, 4, 3)
+    feet = table[:, 5:17].reshape(-1, 4, 3)
+    np.testing.assert_allclose(model.forward_kinematics(q), feet, atol=1e-9)
+    # Trot: diagonal legs in phase (RF with LH, LF with RH).
+    np.testing.assert_allclose(table[:, 1], table[:, 4], atol=1e-6)
+
+
+def test_trace_with_overrides_and_another_robot(tmp_path):
+    out = tmp_path / "side.csv"
+    r = gaitlab(
+        "trace", "--preset", "walk", "--robot", "aliengo", "--set", "direction=90",
+        "--set", "stride_length=0.08", "--seconds", "0.5", "--rate", "100", "--out", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    _, table = read_csv(out)
+    assert table.shape[0] == 50
+    # Sidewalk 90 deg: the feet move in y, not in x.
+    fx = table[:, 5:17].reshape(-1, 4, 3)
+    assert np.ptp(fx[..., 1], axis=0).min() > 0.05 and np.ptp(fx[..., 0], axis=0).max() < 1e-9
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["trace", "--preset", "canter", "--out", "x.csv"], "unknown preset 'canter'"),
+        (["trace", "--set", "speed=3", "--out", "x.csv"], "speed: unknown parameter"),
+        (["trace", "--set", "stride_length=2", "--out", "x.csv"], "stride_length: 2 m is outside"),
+        (["trace", "--set", "beta", "--out", "x.csv"], "expected NAME=VALUE"),
+        (["trace", "--robot", "nowhere.urdf", "--out", "x.csv"], "nowhere.urdf"),
+        (["trace", "--robot", "minitaur", "--out", "x.csv"], "minitaur"),
+        (["trace", "--seconds", "-1", "--out", "x.csv"], "must be positive"),
+        (["trace", "--set", "body_height=1.2", "--out", "x.csv"], "body height 1.200 m"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_clear_line(tmp_path, args, needle):
+    r = gaitlab(*args, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("gaitlab: error:") and needle in lines[0]
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_minitaur_urdf_path_is_refused_with_what_is_missing(tmp_path):
+    import pybullet_data
+
+    urdf = f"{pybullet_data.getDataPath()}/quadruped/minitaur.urdf"
+    r = gaitlab("trace", "--robot", urdf, "--out", str(tmp_path / "m.csv"))
+    assert r.returncode == 2 and "leg" in r.stderr
+
+
+def test_bench_prints_json_with_the_required_keys(capsys):
+    assert main(["bench", "--quick"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    for key in ("tick_us", "batch_size", "batch_tick_ms", "batch_ns_per_robot"):
+        assert figures[key] > 0
+    assert figures["batch_size"] == 4096
+    assert figures["batch_ns_per_robot"] == pytest.approx(
+        figures["batch_tick_ms"] * 1e6 / 4096, rel=0.01
+    )
+
+
+def test_presets_listing_and_help(capsys):
+    assert main(["presets"]) == 0
+    out = capsys.readouterr().out
+    for name in ("walk", "trot", "pace", "gallop"):
+        assert name in out
+    assert "bound" in out
+    with pytest.raises(SystemExit):
+        main(["trace", "--help"])
+    help_text = capsys.readouterr().out
+    for leg in LEG_NAMES:
+        assert f"phase_{leg}" in help_text or "phase_RF" in help_text
+    assert "stride_length" in help_text and "deg" in help_text

@@ -1,0 +1,84 @@
+"""The gait generator on real robot models: CPG + mapping + IK, batching, atomic updates."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gaitlab.core.params import GaitParams
+from gaitlab.errors import GaitlabError, ParameterError
+from gaitlab.robot.catalog import load_robot
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.presets import PresetLibrary
+
+
+@pytest.fixture(scope="module")
+def a1():
+    return load_robot("a1")
+
+
+@pytest.mark.parametrize("robot", ["a1", "aliengo", "mini_cheetah"])
+@pytest.mark.parametrize("preset", ["walk", "trot", "pace", "gallop"])
+def test_bundled_presets_are_feasible_on_the_builtin_robots(robot, preset):
+    model = load_robot(robot)
+    gen = GaitGenerator(model, PresetLibrary().load(preset).params)
+    for _ in range(150):
+        s = gen.step()
+        assert s.ok.all(), model.ik.solve(s.feet[0]).describe_failures()
+    # The joint angles really put the feet where the mapping function asked.
+    np.testing.assert_allclose(model.forward_kinematics(s.q[0]), s.feet[0], atol=1e-9)
+
+
+def test_joint_targets_have_no_jumps_across_a_gait_switch(a1):
+    gen = GaitGenerator(a1, GaitParams(gait="walk"))
+    qs = [gen.step().q[0] for _ in range(300)]
+    gen.set_params(GaitParams(gait="trot", stride_length=0.08))
+    qs += [gen.step().q[0] for _ in range(600)]
+    speed = np.abs(np.diff(np.array(qs), axis=0)) * 300  # rad/s per joint
+    # Joint speeds stay inside the URDF's velocity limits, before, across and after the switch.
+    assert (speed < a1.velocity_limits).all()
+    assert speed[290:320].max() < 2 * speed[:290].max()  # the switch is not a jump
+
+
+def test_set_params_is_atomic(a1):
+    gen = GaitGenerator(a1, GaitParams())
+    before = gen.params
+    with pytest.raises(GaitlabError):
+        gen.set_params(GaitParams(body_height=0.9))  # far beyond the A1's legs
+    with pytest.raises(ParameterError):
+        gen.set_params([GaitParams(), GaitParams()])  # wrong count
+    assert gen.params == before
+    gen.step()
+
+
+def test_batch_matches_single_robots(a1):
+    params = [
+        GaitParams(gait=g, stride_length=0.04 + 0.01 * k)
+        for k, g in enumerate(["walk", "trot", "pace"])
+    ]
+    batch = GaitGenerator(a1, params)
+    singles = [GaitGenerator(a1, p) for p in params]
+    for _ in range(40):
+        b = batch.step()
+        for k, g in enumerate(singles):
+            s = g.step()
+            np.testing.assert_allclose(b.feet[k], s.feet[0], atol=1e-9)
+            np.testing.assert_allclose(b.q[k], s.q[0], atol=1e-7)
+
+
+def test_preview_is_one_cycle_and_flags_unreachable_parts(a1):
+    gen = GaitGenerator(a1, GaitParams(stride_length=0.06))
+    prev = gen.preview_cycle(samples=64)
+    assert prev.feet.shape == (64, 4, 3) and prev.ok.all()
+    np.testing.assert_allclose(prev.feet[0], prev.feet[-1], atol=1e-12)  # closed loop
+    gen.set_params(GaitParams(stride_length=0.3, stride_height=0.2))
+    assert not gen.preview_cycle(samples=64).ok.all()
+
+
+def test_unreachable_targets_are_flagged_not_clipped(a1):
+    gen = GaitGenerator(a1, GaitParams(stride_length=0.3, stride_height=0.2, omega_sw=math.pi))
+    flags = [gen.step() for _ in range(300)]
+    assert any(not s.ok.all() for s in flags)
+    assert all(np.isfinite(s.q).all() for s in flags)
