@@ -146,9 +146,17 @@ class FootTrajectory:
             arr.setflags(write=False)
         return cls(num_robots=n, stride_vectors=vectors, stride_height=sh, p_idle=idle)
 
-    def feet(self, phase: np.ndarray) -> np.ndarray:
-        """Foot positions [m] in the body frame, shape (N, 4, 3), for phases (N, 4) [rad]."""
+    def feet(self, phase: np.ndarray, amplitude: np.ndarray | float = 1.0) -> np.ndarray:
+        """Foot positions [m] in the body frame, shape (N, 4, 3), for phases (N, 4) [rad].
+
+        ``amplitude`` (scalar or (N, 1), in [0, 1]) scales the whole stride, length and
+        height: 0 holds every foot at P_idle, so a gait can start from and stop at a standing
+        pose without a jump.
+        """
         x0, z0 = base_stride(phase)
+        if not (isinstance(amplitude, float) and amplitude == 1.0):
+            x0 = x0 * amplitude
+            z0 = z0 * amplitude
         feet = x0[..., None] * self.stride_vectors + self.p_idle
         feet[..., 2] += self.stride_height * z0
         return feet

@@ -118,6 +118,7 @@ class GaitGenerator:
         self._t = 0.0
         self._network = self._initial_network(initial, seed)
         self._q: np.ndarray | None = None
+        self._amplitude: np.ndarray | float = 1.0
 
     # -- parameters -------------------------------------------------------------------------
 
@@ -210,6 +211,30 @@ class GaitGenerator:
         self._q = None
 
     @property
+    def amplitude(self) -> np.ndarray | float:
+        """Fraction of the stride in force: scalar or (N, 1) in [0, 1] (:meth:`set_amplitude`)."""
+        return self._amplitude
+
+    def set_amplitude(self, amplitude: float | np.ndarray) -> None:
+        """Scale the stride (length and height) of every robot, or per robot with shape (N,).
+
+        0 keeps every foot at its neutral position while the oscillators run on, 1 is the full
+        gait. A runner ramps it to start and stop walking without a jump in the foot targets.
+        """
+        value = np.asarray(amplitude, dtype=float)
+        if value.ndim == 0:
+            scalar = float(value)
+            if not 0.0 <= scalar <= 1.0:
+                raise ParameterError(f"amplitude: must be in [0, 1], got {scalar}")
+            self._amplitude = 1.0 if scalar == 1.0 else scalar
+            return
+        if value.shape != (self.num_robots,) or not ((value >= 0) & (value <= 1)).all():
+            raise ParameterError(
+                f"amplitude: expected values in [0, 1], shape ({self.num_robots},)"
+            )
+        self._amplitude = value.reshape(-1, 1).copy()
+
+    @property
     def t(self) -> float:
         """Generator time [s]."""
         return self._t
@@ -234,7 +259,7 @@ class GaitGenerator:
         return self._solve(self._network.phase, self._coeffs)
 
     def _solve(self, phase: np.ndarray, coeffs: PreparedParams) -> GaitSample:
-        feet = coeffs.trajectory.feet(phase)
+        feet = coeffs.trajectory.feet(phase, self._amplitude)
         ik = self.model.ik.solve(feet, q_seed=self._q)
         self._q = ik.q
         return GaitSample(
