@@ -1,0 +1,112 @@
+"""The backend interface: anything that can execute joint targets at a fixed control rate.
+
+A backend is built by the caller and passed in (to the runner, the experiments, the web app).
+The kinematic backend, the PyBullet simulation and the serial hardware link all implement
+:class:`Backend`; the runner never knows which one it drives.
+
+Joint arrays are (4, 3) in gaitlab's leg order (RF, LF, RH, LH) and the URDF's sign
+convention; the world frame is z up, the robot starts at the origin facing +x.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
+from gaitlab.errors import GaitlabError
+from gaitlab.robot.model import RobotModel
+
+__all__ = ["Backend", "BackendError", "RobotState", "quat_to_rpy"]
+
+
+class BackendError(GaitlabError):
+    """A backend cannot start, or lost the robot (simulator gone, link lost)."""
+
+
+def quat_to_rpy(wxyz: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw [rad] (extrinsic x-y-z, i.e. R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    w, x, y, z = (float(v) for v in wxyz)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def _vec(n: int) -> np.ndarray:
+    return np.zeros(n)
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """What a backend measured at the end of a control tick."""
+
+    t: float
+    """Backend time [s]: simulated time for a simulator, wall-clock time for hardware."""
+    q: np.ndarray
+    """(4, 3) measured joint angles [rad]."""
+    base_position: np.ndarray = field(default_factory=lambda: _vec(3))
+    """(3,) base (body link) origin in the world frame [m]."""
+    base_orientation: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    """(4,) base orientation, quaternion w, x, y, z (world from body)."""
+    base_linear_velocity: np.ndarray = field(default_factory=lambda: _vec(3))
+    """(3,) base velocity in the world frame [m/s]."""
+    base_angular_velocity: np.ndarray = field(default_factory=lambda: _vec(3))
+    """(3,) base angular velocity in the world frame [rad/s]."""
+    foot_contact: np.ndarray = field(default_factory=lambda: np.zeros(NUM_LEGS, dtype=bool))
+    """(4,) True where the foot touches the ground."""
+    body_contact: bool = False
+    """True if a link other than a foot (the body, a thigh, ...) touches the ground."""
+
+    @property
+    def rpy(self) -> np.ndarray:
+        """(3,) roll, pitch, yaw of the base [rad]."""
+        return quat_to_rpy(self.base_orientation)
+
+
+class Backend(ABC):
+    """Executes joint targets for one robot at a fixed control period :attr:`dt`.
+
+    Lifecycle: build, :meth:`reset` to a pose, then :meth:`step` once per control tick, then
+    :meth:`close` (or use the backend as a context manager).
+    """
+
+    #: Short name for messages and the UI ("kinematic", "sim", "serial").
+    name: str = "backend"
+    #: True if the backend simulates or measures real dynamics (the body can move, fall).
+    has_physics: bool = False
+
+    def __init__(self, model: RobotModel, *, dt: float) -> None:
+        if not dt > 0:
+            raise BackendError(f"dt: control period must be positive, got {dt}")
+        self.model = model
+        self.dt = float(dt)
+
+    @abstractmethod
+    def reset(self, q: np.ndarray, *, base_height: float) -> RobotState:
+        """Put the robot at rest in joint pose ``q`` (4, 3), body origin ``base_height`` m above
+        the ground at the world origin, facing +x. Returns the measured state."""
+
+    @abstractmethod
+    def step(self, q_target: np.ndarray) -> RobotState:
+        """Command ``q_target`` (4, 3) [rad], advance one control period, return the state."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the simulator / port. Idempotent."""
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _check_target(self, q_target: np.ndarray) -> np.ndarray:
+        q = np.asarray(q_target, dtype=float)
+        if q.shape != (NUM_LEGS, JOINTS_PER_LEG):
+            raise BackendError(f"joint targets: expected shape (4, 3), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise BackendError("joint targets: NaN or infinite values are never sent")
+        return q

@@ -1,0 +1,546 @@
+"""The PyBullet simulation backend: the robot's URDF on a flat plane, joints under position control.
+
+One :class:`PyBulletBackend` owns one PyBullet physics server (a ``BulletClient``), so several
+backends can run side by side in one process. ``pybullet`` is imported when a backend is built,
+never when :mod:`gaitlab.backends.base` or this module is imported.
+
+The scene: gravity along -z, the ``plane.urdf`` ground of ``pybullet_data``, the robot loaded
+with its URDF inertias and no self collision. Each control tick sets the 12 leg joints' position
+targets (PyBullet's ``POSITION_CONTROL`` motors, torque capped at the URDF effort limit) and runs
+``physics_substeps`` physics steps of ``dt / physics_substeps`` each.
+
+Frames: PyBullet places a multibody's base by its *centre of mass frame* (the URDF inertial origin,
+rotated to the principal axes of inertia). :class:`RobotState` reports the *body link origin*, so
+positions, orientations and velocities are converted between the two here. Quaternions are
+x, y, z, w in PyBullet and w, x, y, z in gaitlab.
+
+Friction: Bullet combines the friction of two touching bodies by multiplying them. Every robot link
+is given a lateral friction of :data:`ROBOT_LATERAL_FRICTION` = 1, so ``ground_friction`` is the
+effective Coulomb coefficient between a foot and the ground.
+
+Contacts: a foot (or the body) touches the ground when one of its contact points with the plane
+carries a normal force; :data:`FOOT_CONTACT_MARGIN` explains the one exception.
+
+Nothing is random: the simulation is deterministic (PyBullet DIRECT with deterministic overlapping
+pairs), so equal inputs give bit-identical states in two backends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaitlab.backends.base import Backend, BackendError, RobotState
+from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
+from gaitlab.robot.model import RobotModel
+
+__all__ = [
+    "DEFAULT_FALLBACK_EFFORT",
+    "DEFAULT_GROUND_FRICTION",
+    "DEFAULT_SERVO_RATE",
+    "DEFAULT_VELOCITY_GAIN",
+    "PyBulletBackend",
+]
+
+DEFAULT_CONTROL_PERIOD = 1.0 / 300.0
+"""Control period [s]: the paper's 300 Hz."""
+
+GRAVITY = 9.81
+"""Magnitude of gravity [m/s²], pointing along -z."""
+
+DEFAULT_GROUND_FRICTION = 0.8
+"""Foot-ground Coulomb friction coefficient [-]: rubber feet on a dry floor (0.6 to 1.0)."""
+
+ROBOT_LATERAL_FRICTION = 1.0
+"""Lateral friction given to every robot link [-]; Bullet multiplies it with the ground's, so the
+effective foot-ground coefficient is ``ground_friction``."""
+
+DEFAULT_SERVO_RATE = 120.0
+"""Default joint servo rate [1/s]: the motors ask for a joint velocity of this times the position
+error. The default position gain is this times the physics timestep (0.4 at 300 Hz physics), so
+the servo is equally stiff for any ``dt`` and ``physics_substeps``."""
+
+DEFAULT_VELOCITY_GAIN = 0.7
+"""PyBullet velocity gain ``kd`` [-] of the joint motors (see :class:`PyBulletBackend`)."""
+
+DEFAULT_FALLBACK_EFFORT = 20.0
+"""Joint torque cap [N m] used where the URDF gives no effort limit (or 0): the order of the
+Mini Cheetah's actuators (17 N m peak), enough for robots of about 10 kg to stand and trot."""
+
+MIN_CONTACT_FORCE = 0.0
+"""A contact point counts as touching when its normal force exceeds this [N]. Bullet also reports
+points a fraction of a millimetre apart (within its contact margin) that carry no load, such as
+the Mini Cheetah's shank mesh beside its foot sphere; those are not contacts."""
+
+FOOT_CONTACT_MARGIN = 0.01
+"""A touching point on a link other than a foot link still counts as that foot's contact when it
+lies within the foot radius plus this [m] of the foot centre: some URDFs (the Mini Cheetah's)
+give the shank a collision mesh that reaches down beside the foot sphere."""
+
+PLANE_URDF = "plane.urdf"
+"""The ground, from ``pybullet_data``."""
+
+_CONTACT_LINK_A = 3  # index of linkIndexA in a getContactPoints() tuple
+_CONTACT_POSITION_ON_A = 5  # index of positionOnA in a getContactPoints() tuple
+_CONTACT_NORMAL_FORCE = 9  # index of normalForce in a getContactPoints() tuple
+_JOINT_NAME = 1  # index of jointName in a getJointInfo() tuple
+_JOINT_TYPE = 2  # index of jointType in a getJointInfo() tuple
+_LINK_NAME = 12  # index of linkName in a getJointInfo() tuple
+_INERTIAL_POSITION = 3  # index of the local inertial position in a getDynamicsInfo() tuple
+_INERTIAL_ORIENTATION = 4  # index of the local inertial orientation in a getDynamicsInfo() tuple
+
+
+def _import_pybullet() -> tuple[Any, Any, Any]:
+    """pybullet, pybullet_data and BulletClient, or a BackendError saying how to get them."""
+    try:
+        import pybullet
+        import pybullet_data
+        from pybullet_utils.bullet_client import BulletClient
+    except ImportError as exc:
+        raise BackendError(
+            f"the simulation backend needs PyBullet, which cannot be imported ({exc}); "
+            "install it with: pip install pybullet"
+        ) from exc
+    return pybullet, pybullet_data, BulletClient
+
+
+Vector = tuple[float, float, float]
+Quaternion = tuple[float, float, float, float]
+"""x, y, z, w as in PyBullet."""
+
+
+def _quat_multiply(a: Quaternion, b: Quaternion) -> Quaternion:
+    """Hamilton product a * b of x, y, z, w quaternions (double precision; PyBullet's own
+    ``multiplyTransforms`` works in single precision)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def _quat_rotate(q: Quaternion, v: Vector) -> Vector:
+    """The vector v rotated by the unit quaternion q (x, y, z, w)."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    tx, ty, tz = 2 * (y * vz - z * vy), 2 * (z * vx - x * vz), 2 * (x * vy - y * vx)
+    return (
+        vx + w * tx + y * tz - z * ty,
+        vy + w * ty + z * tx - x * tz,
+        vz + w * tz + x * ty - y * tx,
+    )
+
+
+def _compose(
+    position_a: Vector, orientation_a: Quaternion, position_b: Vector, orientation_b: Quaternion
+) -> tuple[Vector, Quaternion]:
+    """The pose T_a * T_b, poses as (position, x-y-z-w quaternion)."""
+    r = _quat_rotate(orientation_a, position_b)
+    position = (position_a[0] + r[0], position_a[1] + r[1], position_a[2] + r[2])
+    return position, _quat_multiply(orientation_a, orientation_b)
+
+
+def _invert(position: Vector, orientation: Quaternion) -> tuple[Vector, Quaternion]:
+    """The pose T^-1, pose as (position, x-y-z-w quaternion)."""
+    x, y, z, w = orientation
+    inverse = (-x, -y, -z, w)
+    r = _quat_rotate(inverse, position)
+    return (-r[0], -r[1], -r[2]), inverse
+
+
+def _positive(name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise BackendError(f"{name}: must be a positive finite number, got {value}")
+    return value
+
+
+def _fraction(name: str, value: float) -> float:
+    value = _positive(name, value)
+    if value > 1:
+        raise BackendError(f"{name}: must be in (0, 1], got {value}")
+    return value
+
+
+class PyBulletBackend(Backend):
+    """The robot simulated by PyBullet on flat ground.
+
+    The joint motors are PyBullet's ``POSITION_CONTROL`` motors. Each physics step of length
+    ``h`` they drive the joint towards the velocity ``kp * (q_target - q) / h + (1 - kd) * v``
+    (``v`` the current joint velocity), a constraint whose torque is capped at the joint's effort
+    limit: ``kp`` is the fraction of the position error removed per physics step, ``kd`` the
+    fraction of the joint velocity that is damped away. The defaults, kp = 0.4 at 300 Hz physics
+    and kd = 0.7, lie in the middle of the range where the open-loop Table 2 trot is stable on the
+    A1, Aliengo and Mini Cheetah (kp 0.3 to 0.6 with kd 0.6 to 0.8; kp = 1, or kd = 0.3 with
+    kp >= 0.4, makes the A1 stumble and turn over). They track the A1 trot targets within
+    0.03 rad (95th percentile of the worst joint; 0.08 rad with kp 0.3, kd 1).
+
+    Args:
+        model: the robot; its :attr:`~RobotModel.urdf_path` is loaded.
+        dt: control period [s], the time one :meth:`step` advances.
+        gui: open PyBullet's window (one per process) instead of the headless DIRECT server.
+        ground_friction: foot-ground Coulomb friction coefficient [-].
+        physics_substeps: physics steps per control period; the physics timestep is
+            ``dt / physics_substeps`` [s].
+        position_gain: motor position gain ``kp`` [-] in (0, 1]; by default
+            :data:`DEFAULT_SERVO_RATE` times the physics timestep.
+        velocity_gain: motor velocity gain ``kd`` [-], in (0, 1].
+        fallback_effort: torque cap [N m] for joints whose URDF effort limit is missing or 0.
+
+    Raises:
+        BackendError: PyBullet is missing, an option is out of range, the URDF does not load in
+            PyBullet, or a joint or foot link of the model is not found in it.
+    """
+
+    name = "sim"
+    has_physics = True
+
+    def __init__(
+        self,
+        model: RobotModel,
+        *,
+        dt: float = DEFAULT_CONTROL_PERIOD,
+        gui: bool = False,
+        ground_friction: float = DEFAULT_GROUND_FRICTION,
+        physics_substeps: int = 1,
+        position_gain: float | None = None,
+        velocity_gain: float = DEFAULT_VELOCITY_GAIN,
+        fallback_effort: float = DEFAULT_FALLBACK_EFFORT,
+    ) -> None:
+        super().__init__(model, dt=dt)
+        if isinstance(physics_substeps, bool) or not isinstance(physics_substeps, int):
+            raise BackendError(f"physics_substeps: expected an integer, got {physics_substeps!r}")
+        if physics_substeps < 1:
+            raise BackendError(f"physics_substeps: must be at least 1, got {physics_substeps}")
+        self.physics_substeps = physics_substeps
+        self.physics_timestep = self.dt / physics_substeps
+        """Length of one physics step [s]."""
+        self.ground_friction = self._check_friction(ground_friction)
+        if position_gain is None:
+            position_gain = DEFAULT_SERVO_RATE * self.physics_timestep
+            if position_gain > 1:
+                raise BackendError(
+                    f"physics timestep {self.physics_timestep} s is too long for the default "
+                    f"servo; use physics_substeps >= {math.ceil(position_gain * physics_substeps)}"
+                )
+        self.position_gain = _fraction("position_gain", position_gain)
+        """PyBullet position gain ``kp`` of the joint motors [-]."""
+        self.velocity_gain = _fraction("velocity_gain", velocity_gain)
+        """PyBullet velocity gain ``kd`` of the joint motors [-]."""
+        fallback = _positive("fallback_effort", fallback_effort)
+        if model.urdf_path is None:
+            raise BackendError(f"{model.name}: the robot model has no URDF file to simulate")
+
+        limits = np.asarray(model.effort_limits, dtype=float)
+        usable = np.isfinite(limits) & (limits > 0)
+        self.effort_limits = np.where(usable, limits, fallback)
+        """(4, 3) torque cap of each joint motor [N m] (URDF limit, or the fallback)."""
+        self.effort_limits.setflags(write=False)
+
+        pybullet, pybullet_data, bullet_client = _import_pybullet()
+        self._pb = pybullet
+        mode = pybullet.GUI if gui else pybullet.DIRECT
+        where = " with a GUI (one per process, needs a display)" if gui else ""
+        try:
+            client = bullet_client(connection_mode=mode)
+        except pybullet.error as exc:
+            raise BackendError(f"cannot start PyBullet{where}: {exc}") from exc
+        if client._client < 0:
+            raise BackendError(f"cannot start PyBullet{where}")
+        self._client: Any = client
+        self._cid: int = client._client
+        try:
+            self._build_scene(Path(pybullet_data.getDataPath()) / PLANE_URDF)
+        except BaseException:
+            self.close()
+            raise
+        self._physics_steps = 0
+        self._state: RobotState | None = None
+
+    # ------------------------------------------------------------------ scene
+
+    def _build_scene(self, plane_path: Path) -> None:
+        pb, cid, model = self._pb, self._cid, self.model
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=self.physics_timestep,
+            numSubSteps=0,
+            deterministicOverlappingPairs=1,
+            physicsClientId=cid,
+        )
+        pb.setGravity(0.0, 0.0, -GRAVITY, physicsClientId=cid)
+        try:
+            self._plane = pb.loadURDF(str(plane_path), physicsClientId=cid)
+        except pb.error as exc:
+            raise BackendError(f"PyBullet cannot load the ground {plane_path}: {exc}") from exc
+        try:
+            self._robot = pb.loadURDF(
+                str(model.urdf_path),
+                basePosition=(0.0, 0.0, 1.0),
+                flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=cid,
+            )
+        except pb.error as exc:
+            raise BackendError(
+                f"PyBullet cannot load the URDF of {model.name} ({model.urdf_path}): {exc}"
+            ) from exc
+        robot = self._robot
+
+        base_name = pb.getBodyInfo(robot, physicsClientId=cid)[0].decode()
+        if base_name != model.body_link:
+            raise BackendError(
+                f"{model.urdf_path}: PyBullet's base link is '{base_name}', the robot model's "
+                f"body is '{model.body_link}'"
+            )
+        joints: dict[str, int] = {}
+        links: dict[str, int] = {base_name: -1}
+        movable: list[int] = []
+        for index in range(pb.getNumJoints(robot, physicsClientId=cid)):
+            info = pb.getJointInfo(robot, index, physicsClientId=cid)
+            joints[info[_JOINT_NAME].decode()] = index
+            links[info[_LINK_NAME].decode()] = index
+            if info[_JOINT_TYPE] != pb.JOINT_FIXED:
+                movable.append(index)
+        names = [name for leg in model.joint_names for name in leg]
+        missing = [name for name in names if name not in joints]
+        if missing:
+            raise BackendError(f"{model.urdf_path}: PyBullet finds no joint(s) {missing}")
+        missing = [name for name in model.foot_links if name not in links]
+        if missing:
+            raise BackendError(f"{model.urdf_path}: PyBullet finds no foot link(s) {missing}")
+        self._joint_indices = [joints[name] for name in names]
+        self._foot_of_link = {links[name]: leg for leg, name in enumerate(model.foot_links)}
+        self._foot_reach = np.asarray(model.foot_radius) + FOOT_CONTACT_MARGIN
+
+        # Movable joints outside the legs would otherwise be held by PyBullet's default
+        # velocity motors; let them move freely.
+        others = [index for index in movable if index not in self._joint_indices]
+        if others:
+            pb.setJointMotorControlArray(
+                robot,
+                others,
+                pb.VELOCITY_CONTROL,
+                forces=[0.0] * len(others),
+                physicsClientId=cid,
+            )
+        for link in links.values():
+            pb.changeDynamics(
+                robot, link, lateralFriction=ROBOT_LATERAL_FRICTION, physicsClientId=cid
+            )
+        self.set_ground_friction(self.ground_friction)
+
+        # Base: body link frame <-> PyBullet's centre-of-mass frame.
+        dynamics = pb.getDynamicsInfo(robot, -1, physicsClientId=cid)
+        self._link_to_com = (
+            tuple(dynamics[_INERTIAL_POSITION]),
+            tuple(dynamics[_INERTIAL_ORIENTATION]),
+        )
+        self._com_to_link = _invert(*self._link_to_com)
+
+        # The hot path: bound once (BulletClient would build a partial on every call).
+        bind = functools.partial
+        self._motor_kwargs = {
+            "forces": self.effort_limits.ravel().tolist(),
+            "positionGains": [self.position_gain] * len(names),
+            "velocityGains": [self.velocity_gain] * len(names),
+        }
+        self._set_motors = bind(
+            pb.setJointMotorControlArray,
+            robot,
+            self._joint_indices,
+            pb.POSITION_CONTROL,
+            physicsClientId=cid,
+        )
+        self._step_simulation = bind(pb.stepSimulation, physicsClientId=cid)
+        self._get_base_pose = bind(pb.getBasePositionAndOrientation, robot, physicsClientId=cid)
+        self._get_base_velocity = bind(pb.getBaseVelocity, robot, physicsClientId=cid)
+        self._get_joint_states = bind(
+            pb.getJointStates, robot, self._joint_indices, physicsClientId=cid
+        )
+        self._get_contacts = bind(
+            pb.getContactPoints, bodyA=robot, bodyB=self._plane, physicsClientId=cid
+        )
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def state(self) -> RobotState:
+        """The state measured by the last :meth:`reset` or :meth:`step`.
+
+        Raises:
+            BackendError: before the first :meth:`reset`.
+        """
+        if self._state is None:
+            raise BackendError("the simulation has no state yet: call reset() first")
+        return self._state
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` was called."""
+        return self._client is None
+
+    def reset(self, q: np.ndarray, *, base_height: float) -> RobotState:
+        """Put the robot at rest in pose ``q`` (4, 3) [rad], body origin at (0, 0, base_height)
+        [m], identity orientation, every velocity zero; simulated time restarts at 0.
+
+        The joint targets are set to ``q`` as well. Contact forces only exist after a physics
+        step, so the returned state reports no contacts.
+
+        Raises:
+            BackendError: NaN/inf or wrongly shaped ``q``, a non-finite height, a closed backend
+                or a lost physics server.
+        """
+        q = self._check_target(q)
+        height = float(base_height)
+        if not math.isfinite(height):
+            raise BackendError(f"base_height: must be a finite length in m, got {base_height}")
+        pb = self._live()
+        try:
+            self._state = self._reset(pb, q, height)
+        except pb.error as exc:
+            raise BackendError(f"PyBullet lost the simulation: {exc}") from exc
+        return self._state
+
+    def _reset(self, pb: Any, q: np.ndarray, height: float) -> RobotState:
+        cid, robot = self._cid, self._robot
+        com_position, com_orientation = _compose(
+            (0.0, 0.0, height), (0.0, 0.0, 0.0, 1.0), *self._link_to_com
+        )
+        pb.resetBasePositionAndOrientation(
+            robot, com_position, com_orientation, physicsClientId=cid
+        )
+        pb.resetBaseVelocity(robot, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=cid)
+        for index, angle in zip(self._joint_indices, q.ravel().tolist(), strict=True):
+            pb.resetJointState(robot, index, angle, 0.0, physicsClientId=cid)
+        self._set_motors(targetPositions=q.ravel().tolist(), **self._motor_kwargs)
+        pb.performCollisionDetection(physicsClientId=cid)  # drop the old pose's contacts
+        self._physics_steps = 0
+        return self._read_state()
+
+    def step(self, q_target: np.ndarray) -> RobotState:
+        """Command ``q_target`` (4, 3) [rad], simulate one control period, return the state.
+
+        Raises:
+            BackendError: NaN/inf or wrongly shaped targets (nothing is applied), a closed
+                backend, or no :meth:`reset` yet.
+        """
+        q = self._check_target(q_target)
+        pb = self._live()
+        if self._state is None:
+            raise BackendError("call reset() before step()")
+        try:
+            self._set_motors(targetPositions=q.ravel().tolist(), **self._motor_kwargs)
+            for _ in range(self.physics_substeps):
+                self._step_simulation()
+            self._physics_steps += self.physics_substeps
+            self._state = self._read_state()
+        except pb.error as exc:
+            raise BackendError(f"PyBullet lost the simulation: {exc}") from exc
+        return self._state
+
+    def step_physics_only(self, n: int) -> None:
+        """Run ``n`` bare physics steps with the current motor targets, reading nothing back.
+
+        For benchmarks that compare raw PyBullet speed with :meth:`step`. Simulated time
+        advances by ``n`` physics timesteps; :attr:`state` is not refreshed.
+        """
+        self._live()
+        step = self._step_simulation
+        for _ in range(int(n)):
+            step()
+        self._physics_steps += int(n)
+
+    def set_ground_friction(self, mu: float) -> None:
+        """Set the foot-ground Coulomb friction coefficient [-] (takes effect at the next step)."""
+        mu = self._check_friction(mu)
+        self._live().changeDynamics(self._plane, -1, lateralFriction=mu, physicsClientId=self._cid)
+        self.ground_friction = mu
+
+    def close(self) -> None:
+        """Disconnect from the physics server. Idempotent."""
+        client, self._client = getattr(self, "_client", None), None
+        if client is not None:
+            # The server may be gone already (e.g. the GUI window was closed).
+            with contextlib.suppress(self._pb.error):
+                client.disconnect()
+
+    # ------------------------------------------------------------------ helpers
+
+    def _live(self) -> Any:
+        if self._client is None:
+            raise BackendError("the simulation backend is closed")
+        return self._pb
+
+    @staticmethod
+    def _check_friction(mu: float) -> float:
+        mu = float(mu)
+        if not (math.isfinite(mu) and mu >= 0):
+            raise BackendError(f"ground_friction: must be a finite number >= 0, got {mu}")
+        return mu
+
+    def _feet_in_world(
+        self, q: np.ndarray, position: np.ndarray, wxyz: tuple[float, float, float, float]
+    ) -> np.ndarray:
+        """(4, 3) foot centres in the world frame [m], from the model's forward kinematics."""
+        w, x, y, z = wxyz
+        rotation = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        return position + self.model.forward_kinematics(q) @ rotation.T
+
+    def _read_state(self) -> RobotState:
+        com_position, com_orientation = self._get_base_pose()
+        position, orientation = _compose(com_position, com_orientation, *self._com_to_link)
+        (vx, vy, vz), (wx, wy, wz) = self._get_base_velocity()
+        # Velocity of the body origin, a point of the rigid base: v_com + omega x r.
+        rx, ry, rz = (a - b for a, b in zip(position, com_position, strict=True))
+        velocity = (vx + wy * rz - wz * ry, vy + wz * rx - wx * rz, vz + wx * ry - wy * rx)
+
+        q = np.array([joint[0] for joint in self._get_joint_states()]).reshape(
+            NUM_LEGS, JOINTS_PER_LEG
+        )
+
+        x, y, z, w = orientation
+        foot_contact = np.zeros(NUM_LEGS, dtype=bool)
+        elsewhere: list[tuple[float, float, float]] = []
+        foot_of_link = self._foot_of_link
+        for point in self._get_contacts():
+            if point[_CONTACT_NORMAL_FORCE] <= MIN_CONTACT_FORCE:
+                continue
+            leg = foot_of_link.get(point[_CONTACT_LINK_A])
+            if leg is None:
+                elsewhere.append(point[_CONTACT_POSITION_ON_A])
+            else:
+                foot_contact[leg] = True
+        body_contact = False
+        if elsewhere:  # rare on most robots: only then are the feet located
+            feet = self._feet_in_world(q, np.array(position), (w, x, y, z))
+            for point in elsewhere:
+                distance = np.linalg.norm(feet - np.asarray(point), axis=1)
+                leg = int(np.argmin(distance))
+                if distance[leg] <= self._foot_reach[leg]:
+                    foot_contact[leg] = True
+                else:
+                    body_contact = True
+
+        return RobotState(
+            t=self._physics_steps * self.physics_timestep,
+            q=q,
+            base_position=np.array(position),
+            base_orientation=np.array((w, x, y, z)),
+            base_linear_velocity=np.array(velocity),
+            base_angular_velocity=np.array((wx, wy, wz)),
+            foot_contact=foot_contact,
+            body_contact=body_contact,
+        )

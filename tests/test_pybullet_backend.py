@@ -1,0 +1,368 @@
+"""The PyBullet backend: interface contract, standing, open-loop trotting, determinism, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from gaitlab.backends.base import BackendError, RobotState
+from gaitlab.core.params import GaitParams
+from gaitlab.robot.catalog import load_robot, resolve_robot
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.model import RobotModel
+
+pytest.importorskip("pybullet")
+
+from gaitlab.backends.pybullet_backend import PyBulletBackend  # noqa: E402
+
+STAND_HEIGHT = 0.27  # [m], the A1 body height of Table 2
+CONTROL_RATE = 300  # [Hz]
+DT = 1.0 / CONTROL_RATE
+
+
+def ticks(seconds: float) -> int:
+    return round(seconds * CONTROL_RATE)
+
+
+@pytest.fixture(scope="module")
+def a1() -> RobotModel:
+    return load_robot("a1")
+
+
+def stance(model: RobotModel, height: float) -> np.ndarray:
+    """Joint angles (4, 3) of the neutral stance: feet under the hips, body at ``height``."""
+    return model.ik.solve(model.neutral_feet(height)).q
+
+
+@pytest.fixture
+def sim(a1: RobotModel) -> Iterator[PyBulletBackend]:
+    backend = PyBulletBackend(a1)
+    yield backend
+    backend.close()
+
+
+def hold(backend: PyBulletBackend, q: np.ndarray, seconds: float) -> list[RobotState]:
+    return [backend.step(q) for _ in range(ticks(seconds))]
+
+
+def state_arrays(state: RobotState) -> list[np.ndarray]:
+    return [
+        np.asarray(state.t),
+        state.q,
+        state.base_position,
+        state.base_orientation,
+        state.base_linear_velocity,
+        state.base_angular_velocity,
+        state.foot_contact,
+        np.asarray(state.body_contact),
+    ]
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of w, x, y, z quaternions."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+# ---------------------------------------------------------------------- architecture
+
+
+def test_importing_the_backend_modules_does_not_load_pybullet():
+    code = (
+        "import sys; import gaitlab.backends.base; import gaitlab.backends.pybullet_backend; "
+        "print('pybullet' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+# ---------------------------------------------------------------------- the interface
+
+
+def test_reset_returns_the_pose_it_was_given(sim: PyBulletBackend, a1: RobotModel):
+    assert sim.name == "sim" and sim.has_physics
+    # A crouched pose high in the air, after some trotting: nothing of the old state survives.
+    sim.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+    generator = GaitGenerator(a1, GaitParams())
+    for _ in range(ticks(0.5)):
+        sim.step(generator.step().q[0])
+    q = stance(a1, 0.22)
+    state = sim.reset(q, base_height=0.6)
+
+    assert state is sim.state
+    assert state.t == 0.0
+    np.testing.assert_allclose(state.q, q, atol=1e-6)
+    np.testing.assert_allclose(state.base_position, [0.0, 0.0, 0.6], atol=1e-6)
+    np.testing.assert_allclose(state.base_orientation, [1.0, 0.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(state.base_linear_velocity, 0.0, atol=1e-9)
+    np.testing.assert_allclose(state.base_angular_velocity, 0.0, atol=1e-9)
+    assert not state.foot_contact.any() and not state.body_contact
+
+
+def test_state_shapes_dtypes_and_time(sim: PyBulletBackend, a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    for k in range(1, 4):
+        state = sim.step(q)
+        assert state is sim.state
+        assert state.t == pytest.approx(k * DT, abs=1e-12)
+    for array, shape in (
+        (state.q, (4, 3)),
+        (state.base_position, (3,)),
+        (state.base_orientation, (4,)),
+        (state.base_linear_velocity, (3,)),
+        (state.base_angular_velocity, (3,)),
+    ):
+        assert array.shape == shape and array.dtype == np.float64
+    assert state.foot_contact.shape == (4,) and state.foot_contact.dtype == bool
+    assert isinstance(state.body_contact, bool)
+    assert isinstance(state.t, float)
+    assert np.linalg.norm(state.base_orientation) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_step_before_reset_and_state_before_reset_raise(sim: PyBulletBackend, a1: RobotModel):
+    with pytest.raises(BackendError, match="reset"):
+        sim.step(stance(a1, STAND_HEIGHT))
+    with pytest.raises(BackendError, match="reset"):
+        _ = sim.state
+
+
+# ---------------------------------------------------------------------- standing
+
+
+def test_a1_stands_still_in_the_neutral_stance(sim: PyBulletBackend, a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    states = hold(sim, q, 2.0)
+    heights = np.array([s.base_position[2] for s in states])
+    roll_pitch = np.array([s.rpy[:2] for s in states])
+    assert np.abs(heights - STAND_HEIGHT).max() < 0.02
+    assert np.degrees(np.abs(roll_pitch)).max() < 3.0
+    # The first physics step after reset finds the feet just touching, not yet loaded.
+    assert all(s.foot_contact.all() for s in states[1:])
+    assert not any(s.body_contact for s in states)
+    assert np.abs(states[-1].q - q).max() < 0.02  # the motors hold the pose
+
+
+def test_body_contact_when_the_robot_lies_on_its_belly(sim: PyBulletBackend, a1: RobotModel):
+    sim.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+    legs_up = stance(a1, STAND_HEIGHT)
+    legs_up[:, 1] = 3.0  # thighs swung up over the back: nothing holds the body up
+    legs_up[:, 2] = -0.95
+    final = hold(sim, legs_up, 1.0)[-1]
+    assert final.body_contact
+    assert final.base_position[2] < 0.1
+
+
+@pytest.mark.parametrize("robot", ["aliengo", "mini_cheetah"])
+def test_other_builtin_robots_load_stand_and_trot(robot: str):
+    model = load_robot(robot)
+    height = model.nominal_body_height
+    q = stance(model, height)
+    generator = GaitGenerator(model, GaitParams(body_height=height))
+    with PyBulletBackend(model) as backend:
+        assert np.all(np.isfinite(backend.effort_limits) & (backend.effort_limits > 0))
+        backend.reset(q, base_height=height)
+        standing = hold(backend, q, 0.5)
+        trotting = [backend.step(generator.step().q[0]) for _ in range(ticks(1.0))]
+    stood = standing[-1]
+    assert abs(stood.base_position[2] - height) < 0.02
+    assert np.degrees(np.abs(stood.rpy[:2])).max() < 3.0
+    assert stood.foot_contact.all()
+    # The Mini Cheetah's shank mesh reaches down beside its foot sphere and takes some load
+    # in stance: that is the foot touching, not the body.
+    assert not any(s.body_contact for s in standing + trotting)
+    assert trotting[-1].base_position[0] - stood.base_position[0] > 0.1
+    assert min(s.base_position[2] for s in trotting) > 0.5 * height
+
+
+# ---------------------------------------------------------------------- walking
+
+
+def test_open_loop_trot_walks_forward_without_falling(sim: PyBulletBackend, a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    start = hold(sim, q, 0.5)[-1].base_position.copy()
+    generator = GaitGenerator(a1, GaitParams())
+    states, stance_phase = [], []
+    for _ in range(ticks(3.0)):
+        sample = generator.step()
+        states.append(sim.step(sample.q[0]))
+        stance_phase.append(sample.phase[0] < 0)
+
+    positions = np.array([s.base_position for s in states])
+    roll_pitch = np.degrees(np.abs([s.rpy[:2] for s in states]))
+    assert positions[-1, 0] - start[0] > 0.3
+    assert positions[:, 2].min() > 0.15
+    assert roll_pitch.max() < 30.0
+    assert not any(s.body_contact for s in states)
+    # Feet are on the ground when the gait puts them in stance (touch-down lags a little).
+    contact = np.array([s.foot_contact for s in states])
+    agreement = (contact == np.array(stance_phase)).mean(axis=0)
+    assert agreement.min() > 0.7
+
+
+def test_base_velocities_are_the_derivatives_of_the_pose(sim: PyBulletBackend, a1: RobotModel):
+    """World-frame velocities of the body origin, checked against finite differences."""
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    generator = GaitGenerator(a1, GaitParams())
+    states = [sim.step(generator.step().q[0]) for _ in range(ticks(1.0))]
+    positions = np.array([s.base_position for s in states])
+    velocities = np.array([s.base_linear_velocity for s in states])
+    assert np.abs(velocities).max() > 0.1  # it does move
+    # Semi-implicit Euler: each step moves the body by the new velocity times dt.
+    np.testing.assert_allclose(np.diff(positions, axis=0) / DT, velocities[1:], atol=1e-3)
+
+    omegas = []
+    for before, after in zip(states[:-1], states[1:], strict=True):
+        conjugate = before.base_orientation * np.array([1.0, -1.0, -1.0, -1.0])
+        delta = quat_multiply(after.base_orientation, conjugate)  # world-frame rotation
+        omegas.append(2.0 * math.copysign(1.0, delta[0]) * delta[1:] / DT)
+    angular = np.array([s.base_angular_velocity for s in states[1:]])
+    assert np.abs(angular).max() > 0.1
+    np.testing.assert_allclose(np.array(omegas), angular, atol=1e-4)
+
+
+def test_no_friction_no_progress(sim: PyBulletBackend, a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    start = hold(sim, q, 0.3)[-1].base_position[0]
+    sim.set_ground_friction(0.0)
+    assert sim.ground_friction == 0.0
+    generator = GaitGenerator(a1, GaitParams())
+    final = [sim.step(generator.step().q[0]) for _ in range(ticks(1.5))][-1]
+    assert abs(final.base_position[0] - start) < 0.05
+
+
+def test_bad_friction_is_refused_and_changes_nothing(sim: PyBulletBackend):
+    for mu in (-0.1, math.nan, math.inf):
+        with pytest.raises(BackendError, match="ground_friction"):
+            sim.set_ground_friction(mu)
+    assert sim.ground_friction == 0.8
+
+
+# ---------------------------------------------------------------------- determinism
+
+
+def test_two_backends_in_one_process_give_identical_states(a1: RobotModel):
+    """Stepped alternately, the two simulations neither interfere nor diverge by one bit."""
+    q = stance(a1, STAND_HEIGHT)
+    generator = GaitGenerator(a1, GaitParams())
+    targets = [q] * ticks(0.3) + [generator.step().q[0] for _ in range(ticks(1.0))]
+    with PyBulletBackend(a1) as first, PyBulletBackend(a1) as second:
+        first.reset(q, base_height=STAND_HEIGHT)
+        second.reset(q, base_height=STAND_HEIGHT)
+        for target in targets:
+            a, b = first.step(target), second.step(target)
+    assert a.base_position[0] > 0.1  # the run did something
+    for x, y in zip(state_arrays(a), state_arrays(b), strict=True):
+        assert np.array_equal(x, y)
+
+
+def test_nan_target_raises_and_applies_nothing(a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    generator = GaitGenerator(a1, GaitParams())
+    targets = [generator.step().q[0] for _ in range(ticks(0.5))]
+    with PyBulletBackend(a1) as faulty, PyBulletBackend(a1) as reference:
+        for backend in (faulty, reference):
+            backend.reset(q, base_height=STAND_HEIGHT)
+            for target in targets[:50]:
+                backend.step(target)
+        before = faulty.state
+        bad = targets[50].copy()
+        bad[2, 1] = np.nan
+        with pytest.raises(BackendError, match="NaN"):
+            faulty.step(bad)
+        with pytest.raises(BackendError, match="shape"):
+            faulty.step(targets[50][:3])
+        assert faulty.state is before
+        for target in targets[50:]:
+            a, b = faulty.step(target), reference.step(target)
+    for x, y in zip(state_arrays(a), state_arrays(b), strict=True):
+        assert np.array_equal(x, y)
+
+
+def test_physics_substeps_keep_control_time_and_stand(a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    with PyBulletBackend(a1, physics_substeps=3) as backend:
+        assert backend.position_gain == pytest.approx(0.4 / 3)  # same servo stiffness
+        backend.reset(q, base_height=STAND_HEIGHT)
+        final = hold(backend, q, 0.5)[-1]
+    assert final.t == pytest.approx(0.5, abs=1e-9)
+    assert abs(final.base_position[2] - STAND_HEIGHT) < 0.02
+    assert final.foot_contact.all()
+
+
+# ---------------------------------------------------------------------- lifecycle and errors
+
+
+def test_close_is_idempotent_and_final(a1: RobotModel):
+    backend = PyBulletBackend(a1)
+    backend.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+    backend.close()
+    backend.close()
+    assert backend.closed
+    with pytest.raises(BackendError, match="closed"):
+        backend.step(stance(a1, STAND_HEIGHT))
+    with pytest.raises(BackendError, match="closed"):
+        backend.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"physics_substeps": 0}, "physics_substeps"),
+        ({"physics_substeps": 1.5}, "physics_substeps"),
+        ({"ground_friction": -1.0}, "ground_friction"),
+        ({"position_gain": 1.5}, "position_gain"),
+        ({"position_gain": 0.0}, "position_gain"),
+        ({"velocity_gain": math.nan}, "velocity_gain"),
+        ({"fallback_effort": 0.0}, "fallback_effort"),
+        ({"dt": 0.0}, "dt"),
+        ({"dt": 0.1}, "physics_substeps >= 12"),
+    ],
+)
+def test_bad_options_are_refused(a1: RobotModel, options: dict, message: str):
+    with pytest.raises(BackendError, match=message):
+        PyBulletBackend(a1, **options)
+
+
+def test_urdf_pybullet_cannot_load_is_reported(a1: RobotModel, tmp_path):
+    broken = tmp_path / "broken.urdf"
+    broken.write_text("<robot name='x'><link name='trunk'>")
+    model = dataclasses.replace(a1, urdf_path=broken)
+    with pytest.raises(BackendError, match="cannot load the URDF"):
+        PyBulletBackend(model)
+
+
+def test_urdf_of_another_robot_is_reported(a1: RobotModel):
+    model = dataclasses.replace(a1, urdf_path=resolve_robot("mini_cheetah"))
+    with pytest.raises(BackendError, match="base link is 'body'"):
+        PyBulletBackend(model)
+
+
+def test_joint_missing_in_the_urdf_is_reported(a1: RobotModel, tmp_path):
+    assert a1.urdf_path is not None
+    text = a1.urdf_path.read_text()
+    text = text.replace('"FR_hip_joint"', '"FR_abduction_joint"')
+    text = text.replace('filename="meshes/', f'filename="{a1.urdf_path.parent}/meshes/')
+    renamed = tmp_path / "a1_renamed.urdf"
+    renamed.write_text(text)
+    model = dataclasses.replace(a1, urdf_path=renamed)
+    with pytest.raises(BackendError, match="no joint.*FR_hip_joint"):
+        PyBulletBackend(model)
