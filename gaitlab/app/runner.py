@@ -1,0 +1,381 @@
+"""The runner: owns the control loop that steps the gait generator and a backend.
+
+* Parameters arrive as new immutable snapshots: :meth:`Runner.set_params` validates and
+  precomputes in the caller's thread (raising on bad input, changing nothing) and leaves the
+  result in a one-slot mailbox; the control loop swaps it in at the start of the next tick. A
+  change is never half-applied and never queued behind older ones.
+* Commands (pause, resume, reset) go through a queue and are executed between ticks.
+* Every tick publishes a :class:`RunnerSnapshot` by replacing one reference: observers (the web
+  UI) read :attr:`Runner.latest` whenever they like and never block the loop.
+* It runs as fast as possible (:meth:`run_for`, for experiments and tests) or locked to the wall
+  clock in a thread (:meth:`start`), sleeping to monotonic deadlines. A tick that ends after its
+  deadline is an overrun: counted and reported, never hidden.
+* Before walking, the robot stands up gently: the backend is reset in a crouch with the feet on
+  the ground, and the body is raised to the requested height along a smoothstep (no drop, no
+  jump). The stride then grows from zero to full over :data:`GAIT_RAMP_TIME` (the gait's first
+  foot targets are up to S_L/2 away from the standing pose: starting at full stride would kick
+  the robot), and a pause shrinks it back to a standing pose before the gait freezes. Falls
+  (large roll or pitch, body too low, body on the ground) stop the gait.
+* A leg whose IK target is unreachable or outside its joint limits keeps its last good target
+  (no garbage reaches the backend) and the failure is counted and shown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaitlab.backends.base import Backend, RobotState
+from gaitlab.core.params import GaitParams
+from gaitlab.errors import GaitlabError
+from gaitlab.robot.generator import GaitGenerator, GaitSample, PreparedParams
+
+__all__ = ["FALL_MAX_TILT", "FALL_MIN_HEIGHT_FRACTION", "RunMode", "Runner", "RunnerSnapshot"]
+
+log = logging.getLogger(__name__)
+
+STAND_UP_TIME = 1.0
+"""Duration of the stand-up [s]."""
+CROUCH_FRACTION = 0.7
+"""The stand-up starts at this fraction of the requested body height."""
+GAIT_RAMP_TIME = 0.5
+"""The stride grows from nothing to full (and shrinks back on pause) over this time [s]."""
+FALL_MAX_TILT = math.radians(60.0)
+"""Roll or pitch beyond this [rad] is a fall."""
+FALL_MIN_HEIGHT_FRACTION = 0.4
+"""A body origin lower than this fraction of the body height is a fall."""
+MAX_CATCH_UP_TICKS = 5
+"""In real-time mode, a loop this many ticks behind skips ahead instead of bursting."""
+
+
+class RunMode(str, enum.Enum):
+    """What the control loop is doing."""
+
+    STANDING_UP = "standing_up"
+    RUNNING = "running"
+    PAUSED = "paused"
+    FALLEN = "fallen"
+
+
+@dataclass(frozen=True)
+class RunnerSnapshot:
+    """The state of the loop after one tick. Immutable; replaced as a whole every tick."""
+
+    tick: int
+    """Ticks since the last reset."""
+    t: float
+    """Backend time [s] (simulated time in a simulator)."""
+    mode: RunMode
+    params: GaitParams
+    """The parameters in force during this tick."""
+    sample: GaitSample | None
+    """The generator's output this tick (None while standing up or paused)."""
+    q_target: np.ndarray
+    """(4, 3) joint targets sent to the backend this tick [rad]."""
+    state: RobotState
+    """What the backend measured."""
+    overruns: int
+    """Real-time ticks that finished after their deadline, since the last reset."""
+    tick_rate: float
+    """Achieved control rate [Hz] (real-time mode; the nominal rate when running fast)."""
+    ik_failures: int
+    """Ticks in which some leg's target was unreachable or outside its joint limits."""
+    amplitude: float
+    """Fraction of the stride in force, 0 (standing) .. 1 (full gait)."""
+    fall: str | None
+    """Why the robot is considered fallen, or None."""
+    error: str | None = None
+    """The last error the loop caught (it keeps running), or None."""
+
+    @property
+    def distance(self) -> float:
+        """Distance of the base from the start, in the ground plane [m]."""
+        return float(np.hypot(*self.state.base_position[:2]))
+
+    @property
+    def heading(self) -> float:
+        """Yaw of the base [rad]."""
+        return float(self.state.rpy[2])
+
+
+class Runner:
+    """Steps a :class:`GaitGenerator` (one robot) and a :class:`Backend` at the backend's rate.
+
+    Args:
+        generator: the gait generator (its ``dt`` is replaced by the backend's).
+        backend: executes the joint targets.
+        stand_up_time: duration of the stand-up [s]; 0 starts in the neutral stance.
+        on_tick: optional callback with each snapshot, called in the control thread (keep it
+            short: experiments record with it).
+    """
+
+    def __init__(
+        self,
+        generator: GaitGenerator,
+        backend: Backend,
+        *,
+        stand_up_time: float = STAND_UP_TIME,
+        on_tick: Callable[[RunnerSnapshot], None] | None = None,
+    ) -> None:
+        if generator.num_robots != 1:
+            raise GaitlabError("the runner drives one robot: use a generator with num_robots=1")
+        self.generator = generator
+        self.backend = backend
+        self.generator.dt = backend.dt
+        self.stand_up_time = float(stand_up_time)
+        self.on_tick = on_tick
+        self._pending: PreparedParams | None = None
+        self._pending_lock = threading.Lock()
+        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._latest: RunnerSnapshot | None = None
+        self._reset_now()
+
+    # -- inputs (any thread) ----------------------------------------------------------------
+
+    @property
+    def params(self) -> GaitParams:
+        """The parameters the loop will use on its next tick."""
+        pending = self._pending
+        return (pending or self.generator.prepared).params[0]
+
+    def set_params(self, params: GaitParams) -> None:
+        """Validate and queue a new parameter snapshot; used from the next tick on.
+
+        Raises:
+            ParameterError, RobotModelError: the running gait is untouched.
+        """
+        prepared = self.generator.prepare(params)
+        with self._pending_lock:
+            self._pending = prepared
+
+    def pause(self) -> None:
+        """Stop walking: the stride shrinks to a standing pose, then the gait freezes."""
+        self._commands.put("pause")
+
+    def resume(self) -> None:
+        """Continue the gait after a pause."""
+        self._commands.put("resume")
+
+    def reset(self) -> None:
+        """Back to the start pose (stand-up again), keeping the current parameters."""
+        self._commands.put("reset")
+
+    @property
+    def latest(self) -> RunnerSnapshot | None:
+        """The newest snapshot (never blocks)."""
+        return self._latest
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def _reset_now(self) -> None:
+        self.generator.reset()
+        self._apply_pending()
+        params = self.generator.prepared.params[0]
+        model = self.generator.model
+        self._body_height = params.body_height
+        crouch = self._body_height
+        if self.stand_up_time > 0:
+            crouch = CROUCH_FRACTION * self._body_height
+            try:
+                model.check_body_height(crouch)
+            except GaitlabError:
+                crouch = self._body_height
+        self._crouch_height = crouch
+        q0 = self._stance_pose(crouch)
+        state = self.backend.reset(q0, base_height=crouch)
+        self._tick = 0
+        self._stand_ticks = max(0, round(self.stand_up_time / self.backend.dt))
+        self._mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
+        self._q_sent = q0
+        self._overruns = 0
+        self._ik_failures = 0
+        self._fall: str | None = None
+        self._ramp = 0.0  # progress of the stride ramp, 0..1
+        self._ramp_target = 1.0
+        self.generator.set_amplitude(0.0)
+        self._rate = 1.0 / self.backend.dt
+        self._publish(None, state, error=None)
+
+    def _stance_pose(self, height: float) -> np.ndarray:
+        model = self.generator.model
+        ik = model.ik.solve(model.neutral_feet(height))
+        if not ik.ok.all():
+            raise GaitlabError("; ".join(ik.describe_failures()))
+        return ik.q
+
+    def _apply_pending(self) -> None:
+        with self._pending_lock:
+            pending, self._pending = self._pending, None
+        if pending is not None:
+            self.generator.apply(pending)
+
+    def _handle_commands(self) -> None:
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if cmd == "reset":
+                self._reset_now()
+            elif cmd == "pause":
+                self._ramp_target = 0.0
+            elif cmd == "resume":
+                self._ramp_target = 1.0
+                if self._mode == RunMode.PAUSED:
+                    self._mode = RunMode.RUNNING
+
+    def step(self) -> RunnerSnapshot:
+        """Run one control tick now (fast mode, or called by the real-time thread)."""
+        self._handle_commands()
+        self._apply_pending()
+        sample = None
+        if self._mode == RunMode.STANDING_UP:
+            q = self._stand_up_target()
+        elif self._mode == RunMode.RUNNING:
+            self._advance_ramp()
+            sample = self.generator.step()
+            q = self._safe_target(sample)
+            if self._ramp == 0.0 and self._ramp_target == 0.0:
+                self._mode = RunMode.PAUSED
+        else:
+            q = self._q_sent
+        state = self.backend.step(q)
+        self._q_sent = q
+        self._tick += 1
+        if self._mode == RunMode.STANDING_UP and self._tick >= self._stand_ticks:
+            self._mode = RunMode.RUNNING
+        fall = self._detect_fall(state)
+        if fall and self._fall is None:
+            self._fall, self._mode = fall, RunMode.FALLEN
+            log.warning("robot fell: %s", fall)
+        return self._publish(sample, state, error=None)
+
+    def _advance_ramp(self) -> None:
+        step = self.backend.dt / GAIT_RAMP_TIME
+        if self._ramp < self._ramp_target:
+            self._ramp = min(self._ramp_target, self._ramp + step)
+        elif self._ramp > self._ramp_target:
+            self._ramp = max(self._ramp_target, self._ramp - step)
+        s = self._ramp
+        self.generator.set_amplitude(s * s * (3.0 - 2.0 * s))
+
+    def _stand_up_target(self) -> np.ndarray:
+        s = min(1.0, (self._tick + 1) / self._stand_ticks)
+        blend = s * s * (3.0 - 2.0 * s)  # smoothstep: zero speed at both ends
+        height = self._crouch_height + (self._body_height - self._crouch_height) * blend
+        return self._stance_pose(height)
+
+    def _safe_target(self, sample: GaitSample) -> np.ndarray:
+        ok = (sample.reachable & sample.within_limits)[0]
+        if ok.all():
+            return sample.q[0]
+        self._ik_failures += 1
+        return np.where(ok[:, None], sample.q[0], self._q_sent)
+
+    def _detect_fall(self, state: RobotState) -> str | None:
+        if not self.backend.has_physics:
+            return None
+        roll, pitch, _ = state.rpy
+        if abs(roll) > FALL_MAX_TILT or abs(pitch) > FALL_MAX_TILT:
+            return f"tilted: roll {math.degrees(roll):.0f} deg, pitch {math.degrees(pitch):.0f} deg"
+        if state.base_position[2] < FALL_MIN_HEIGHT_FRACTION * self._body_height:
+            return f"body too low: {state.base_position[2]:.3f} m"
+        if state.body_contact:
+            return "body touching the ground"
+        return None
+
+    def _publish(
+        self, sample: GaitSample | None, state: RobotState, *, error: str | None
+    ) -> RunnerSnapshot:
+        snap = RunnerSnapshot(
+            tick=self._tick,
+            t=state.t,
+            mode=self._mode,
+            params=self.generator.prepared.params[0],
+            sample=sample,
+            q_target=self._q_sent,
+            state=state,
+            overruns=self._overruns,
+            tick_rate=self._rate,
+            ik_failures=self._ik_failures,
+            amplitude=float(np.mean(self.generator.amplitude)),
+            fall=self._fall,
+            error=error,
+        )
+        self._latest = snap
+        if self.on_tick is not None:
+            self.on_tick(snap)
+        return snap
+
+    def run_for(self, seconds: float) -> RunnerSnapshot:
+        """Run ``seconds`` of backend time as fast as possible; return the last snapshot."""
+        snap = self._latest
+        for _ in range(max(0, round(seconds / self.backend.dt))):
+            snap = self.step()
+        assert snap is not None
+        return snap
+
+    # -- real time --------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Run the loop in a background thread, locked to the wall clock."""
+        if self._thread is not None:
+            raise GaitlabError("runner already started")
+        self._stop.clear()
+        self._thread = threading.Thread(
+            target=self._realtime_loop, name="gaitlab-control", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the real-time loop (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _realtime_loop(self) -> None:
+        dt = self.backend.dt
+        clock = time.monotonic
+        next_deadline = clock() + dt
+        window_start, window_ticks = clock(), 0
+        while not self._stop.is_set():
+            try:
+                self.step()
+            except Exception as exc:  # the loop must survive anything a tick throws
+                log.exception("control tick failed")
+                latest = self._latest
+                if latest is not None:
+                    self._latest = _with_error(latest, f"{type(exc).__name__}: {exc}")
+            now = clock()
+            if now > next_deadline:
+                self._overruns += 1
+                if now - next_deadline > MAX_CATCH_UP_TICKS * dt:
+                    next_deadline = now  # too far behind: resynchronise instead of bursting
+            window_ticks += 1
+            if now - window_start >= 1.0:
+                self._rate = window_ticks / (now - window_start)
+                window_start, window_ticks = now, 0
+            delay = next_deadline - clock()
+            if delay > 0:
+                self._stop.wait(delay)
+            next_deadline += dt
+
+
+def _with_error(snap: RunnerSnapshot, error: str) -> RunnerSnapshot:
+    return dataclasses.replace(snap, error=error)
