@@ -65,6 +65,41 @@ def bench_generator(model: RobotModel, *, quick: bool = False) -> dict[str, floa
     }
 
 
-def run_bench(model: RobotModel, *, quick: bool = False) -> dict[str, float | int | str]:
-    """All benchmark figures."""
-    return dict(bench_generator(model, quick=quick))
+def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, float]:
+    """Simulated seconds per wall second: the full loop (runner + generator + PyBullet at
+    300 Hz) and bare ``stepSimulation`` on the same scene, measured in the same run."""
+    from gaitlab.app.runner import Runner
+    from gaitlab.backends.pybullet_backend import PyBulletBackend
+
+    seconds = 2.0 if quick else 10.0
+    clock = time.perf_counter
+    with PyBulletBackend(model) as backend:
+        runner = Runner(GaitGenerator(model, GaitParams()), backend)
+        runner.run_for(1.5)  # stand up and start walking before timing
+        t0 = clock()
+        runner.run_for(seconds)
+        full = clock() - t0
+        steps = round(seconds / backend.dt)
+        t0 = clock()
+        backend.step_physics_only(steps)
+        bare = clock() - t0
+    return {
+        "sim_rtf": round(seconds / full, 2),
+        "physics_rtf": round(seconds / bare, 2),
+        "sim_overhead_pct": round(100.0 * (full - bare) / bare, 1),
+        "sim_tick_us": round(full / steps * 1e6, 1),
+        "physics_step_us": round(bare / steps * 1e6, 1),
+        "sim_seconds_timed": seconds,
+    }
+
+
+def run_bench(
+    model: RobotModel, *, quick: bool = False, sections: tuple[str, ...] = ("generator", "sim")
+) -> dict[str, float | int | str]:
+    """All benchmark figures (``sections`` picks a subset)."""
+    figures: dict[str, float | int | str] = {}
+    if "generator" in sections:
+        figures.update(bench_generator(model, quick=quick))
+    if "sim" in sections:
+        figures.update(bench_simulation(model, quick=quick))
+    return figures

@@ -85,11 +85,41 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser(
         "bench",
         help="print speed figures as JSON",
-        description="Time the generator (CPG + mapping + IK) for one robot and a batch of 4096; "
-        "print one JSON object.",
+        description="Time the generator (CPG + mapping + IK) for one robot and a batch of 4096, "
+        "and the full simulation loop against bare PyBullet stepping; print one JSON object.",
     )
     bench.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    bench.add_argument(
+        "--only",
+        action="append",
+        choices=["generator", "sim"],
+        help="run only these sections (repeatable; default all)",
+    )
+
+    experiment = sub.add_parser(
+        "experiment",
+        help="run the paper's simulation experiments (PyBullet), write metrics and plots",
+        description="Run one of the paper's section 3.1 experiments in PyBullet at 300 Hz and "
+        "write metrics.json and PNG plots (and, for 'all', report.md) into --out.",
+    )
+    experiment.add_argument(
+        "name",
+        choices=["gaits", "frequency", "stride", "transition", "turning", "sidewalk", "all"],
+        help="gaits: 5 s per gait; frequency: omega_sw 4pi->6pi; stride: S_L 0.03->0.08 m; "
+        "transition: walk->trot; turning: four turns in 15 s; sidewalk: 90 and 45 deg; all",
+    )
+    experiment.add_argument("--out", type=Path, required=True, metavar="DIR", help="output dir")
+    experiment.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
+    experiment.add_argument(
+        "--friction", type=float, default=None, help="ground friction coefficient (default 0.8)"
+    )
+    experiment.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="start the oscillators from random states with this seed (default: on the pattern)",
+    )
 
     presets = sub.add_parser("presets", help="list the available presets")
     presets.add_argument("--show", metavar="NAME", help="print one preset's file")
@@ -133,7 +163,30 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from gaitlab.app.bench import run_bench
     from gaitlab.robot.catalog import load_robot
 
-    print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick)))
+    sections = tuple(args.only) if args.only else ("generator", "sim")
+    print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick, sections=sections)))
+    return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from gaitlab.app.experiments import run_experiment, summarize
+    from gaitlab.backends.pybullet_backend import DEFAULT_GROUND_FRICTION, PyBulletBackend
+    from gaitlab.robot.catalog import load_robot
+
+    friction = DEFAULT_GROUND_FRICTION if args.friction is None else args.friction
+    if not friction > 0:
+        raise GaitlabError("--friction must be positive")
+    model = load_robot(args.robot)
+
+    def backend(m):
+        return PyBulletBackend(m, ground_friction=friction)
+
+    info = {"name": "pybullet", "ground_friction": friction, "dt": 1.0 / 300.0}
+    doc = run_experiment(
+        args.name, model, args.out, backend_factory=backend, backend_info=info, seed=args.seed
+    )
+    print(summarize(args.name, doc))
+    print(f"wrote {args.out / 'metrics.json'}")
     return 0
 
 
@@ -155,7 +208,12 @@ def _cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"trace": _cmd_trace, "bench": _cmd_bench, "presets": _cmd_presets}
+_COMMANDS = {
+    "trace": _cmd_trace,
+    "bench": _cmd_bench,
+    "experiment": _cmd_experiment,
+    "presets": _cmd_presets,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,518 @@
+"""``gaitlab experiment``: the paper's simulation experiments (section 3.1), one command each.
+
+Every experiment stands the robot up (1 s, not counted), then runs a schedule of parameter sets
+in the PyBullet backend at 300 Hz, as fast as the machine allows, and records the body. It
+writes ``metrics.json`` (the metrics, the paper's figure where it gives one, and everything
+needed to repeat the run: robot, URDF, parameters, schedule, backend settings, seed) and PNG
+plots into the output directory. The simulation is deterministic: the same command gives the
+same numbers.
+
+Positions are those of the body (trunk link) origin in the world frame; the paper calls it the
+CoG. Nothing here is tuned to match the paper: its robot is not the A1 (see ``report.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaitlab import __version__
+from gaitlab.app.runner import Runner, RunnerSnapshot
+from gaitlab.atomicfile import atomic_write_text
+from gaitlab.backends.base import Backend
+from gaitlab.core.analysis import relative_liftoff_phases
+from gaitlab.core.gaits import gait_offsets
+from gaitlab.core.params import GaitParams
+from gaitlab.errors import GaitlabError
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.model import RobotModel
+from gaitlab.robot.presets import PresetLibrary
+
+__all__ = ["EXPERIMENTS", "Recording", "record", "run_experiment"]
+
+CONTROL_RATE = 300.0
+"""The paper's control and simulation rate [Hz]."""
+STAND_UP_TIME = 1.0
+"""Stand-up before each run [s]; not part of the recorded time."""
+PATTERN_TOLERANCE = 0.1
+"""Phase tolerance of the gait-transition measurement [rad] (issue: within 0.1 rad)."""
+
+BackendFactory = Callable[[RobotModel], Backend]
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One simulated run, sampled every control tick after the stand-up."""
+
+    t: np.ndarray
+    """(T,) time since the schedule started [s]."""
+    position: np.ndarray
+    """(T, 3) body origin in the world [m]."""
+    rpy: np.ndarray
+    """(T, 3) roll, pitch, yaw [rad], yaw unwrapped."""
+    phase: np.ndarray
+    """(T, 4) oscillator phases [rad]."""
+    contact: np.ndarray
+    """(T, 4) foot contacts."""
+    fell_at: float | None
+    """Time of the first fall [s], or None."""
+    fall_reason: str | None
+
+    @property
+    def fell(self) -> bool:
+        return self.fell_at is not None
+
+    def window(self, start: float, end: float) -> np.ndarray:
+        return (self.t >= start) & (self.t <= end)
+
+    def mean_speed(self, start: float, end: float) -> float:
+        """Mean forward (world x) speed between two times [m/s]."""
+        i0, i1 = np.searchsorted(self.t, [start, end])
+        i1 = min(i1, len(self.t) - 1)
+        return float((self.position[i1, 0] - self.position[i0, 0]) / (self.t[i1] - self.t[i0]))
+
+
+def record(
+    model: RobotModel,
+    schedule: Sequence[tuple[float, GaitParams]],
+    seconds: float,
+    *,
+    backend_factory: BackendFactory,
+    initial: str = "pattern",
+    seed: int | None = None,
+) -> Recording:
+    """Run ``schedule`` (start time [s], parameters) for ``seconds`` after a stand-up."""
+    if not schedule or schedule[0][0] != 0.0:
+        raise GaitlabError("a schedule starts with the parameters at t = 0")
+    samples: list[RunnerSnapshot] = []
+    backend = backend_factory(model)
+    try:
+        generator = GaitGenerator(
+            model, schedule[0][1], dt=1.0 / CONTROL_RATE, initial=initial, seed=seed
+        )
+        runner = Runner(generator, backend, stand_up_time=STAND_UP_TIME)
+        runner.run_for(STAND_UP_TIME)
+        # Restart the oscillators so that t = 0 is the first tick of the gait.
+        generator.reset(initial=initial, seed=seed)
+        pending = list(schedule[1:])
+        runner.on_tick = samples.append
+        t0 = runner.latest.t
+        for _ in range(round(seconds * CONTROL_RATE)):
+            t = runner.latest.t - t0
+            while pending and t >= pending[0][0] - 1e-9:
+                runner.set_params(pending.pop(0)[1])
+            runner.step()
+    finally:
+        backend.close()
+    t = np.array([s.t for s in samples]) - t0
+    rpy = np.array([s.state.rpy for s in samples])
+    rpy[:, 2] = np.unwrap(rpy[:, 2])
+    fall = next((s for s in samples if s.fall), None)
+    return Recording(
+        t=t,
+        position=np.array([s.state.base_position for s in samples]),
+        rpy=rpy,
+        phase=np.array([s.sample.phase[0] if s.sample else np.full(4, np.nan) for s in samples]),
+        contact=np.array([s.state.foot_contact for s in samples]),
+        fell_at=None if fall is None else float(fall.t - t0),
+        fall_reason=None if fall is None else fall.fall,
+    )
+
+
+# ------------------------------------------------------------------------------ metrics
+
+
+def pattern_settle_time(rec: Recording, gait: str, switch_time: float) -> float | None:
+    """Time after ``switch_time`` from which every lift-off cycle matches ``gait``'s Table 1
+    relative phases within :data:`PATTERN_TOLERANCE` [s]; None if it never settles."""
+    phi = gait_offsets(gait)
+    expected = (phi - phi[1]) % (2 * math.pi)
+    valid = ~np.isnan(rec.phase[:, 0])
+    times, rel = relative_liftoff_phases(rec.t[valid], rec.phase[valid])
+    after = times > switch_time
+    times, rel = times[after], rel[after]
+    err = np.abs(np.angle(np.exp(1j * (rel - expected)))).max(axis=1)
+    ok = err < PATTERN_TOLERANCE
+    for k in range(len(ok)):
+        if ok[k:].all():
+            return float(times[k] - switch_time)
+    return None
+
+
+def vertical_settle_time(rec: Recording, switch_time: float, period: float) -> float | None:
+    """Time after ``switch_time`` from which the body's vertical oscillation has made 90 % of
+    its change from the old gait's level to the new one's [s].
+
+    The oscillation is the RMS of z about its moving mean over one gait cycle of the new gait;
+    the old level is its median over the second before the switch, the new level its median over
+    the last second. None if it never settles (or the two levels are indistinguishable).
+    """
+    n = max(3, round(period * CONTROL_RATE))
+    z = rec.position[:, 2]
+    kernel = np.ones(n) / n
+    mean = np.convolve(z, kernel, mode="same")
+    rms = np.sqrt(np.convolve((z - mean) ** 2, kernel, mode="same"))
+    # Two passes of a length-n window: the last n samples see the zero padding; leave them out.
+    valid = np.arange(len(rec.t)) < len(rec.t) - n
+    old = float(np.median(rms[rec.window(switch_time - 1.0, switch_time)]))
+    new = float(np.median(rms[valid & (rec.t > rec.t[-1] - 1.0)]))
+    if abs(old - new) < 1e-4:
+        return None
+    settled = np.abs(rms - new) <= 0.1 * abs(old - new)
+    idx = np.flatnonzero((rec.t > switch_time) & valid)
+    for k, i in enumerate(idx):
+        if settled[idx[k:]].all():
+            return float(rec.t[i] - switch_time)
+    return None
+
+
+def _deg(x: float) -> float:
+    return round(math.degrees(x), 2)
+
+
+def _r(x: float, nd: int = 4) -> float:
+    return round(float(x), nd)
+
+
+# ------------------------------------------------------------------------------ plotting
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise GaitlabError(
+            "the experiment plots need matplotlib: pip install 'gaitlab[experiment]'"
+        ) from None
+    return plt
+
+
+def _save(fig: Any, out: Path, name: str) -> str:
+    path = out / name
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return name
+
+
+# ------------------------------------------------------------------------------ experiments
+
+
+@dataclass
+class Context:
+    """What every experiment gets."""
+
+    model: RobotModel
+    backend_factory: BackendFactory
+    out: Path
+    presets: PresetLibrary
+    seed: int | None
+    runs: list[dict[str, Any]] = field(default_factory=list)
+
+    def preset(self, name: str) -> GaitParams:
+        return self.presets.load(name).params
+
+    def record(
+        self, label: str, schedule: Sequence[tuple[float, GaitParams]], seconds: float
+    ) -> Recording:
+        rec = record(
+            self.model,
+            schedule,
+            seconds,
+            backend_factory=self.backend_factory,
+            initial="pattern" if self.seed is None else "random",
+            seed=self.seed,
+        )
+        self.runs.append(
+            {
+                "label": label,
+                "seconds": seconds,
+                "schedule": [{"t": t, "params": p.to_display()} for t, p in schedule],
+            }
+        )
+        return rec
+
+
+def exp_gaits(ctx: Context) -> dict[str, Any]:
+    """5 s per gait with the Table 2 presets (paper section 3.1, first experiment)."""
+    plt = _pyplot()
+    seconds = 5.0
+    paper = {
+        "trot": {"distance_x": 1.95},
+        "walk": {"distance_x": 1.0},
+        "gallop": {"lateral_deviation": 0.2},
+    }
+    metrics: dict[str, Any] = {}
+    fig, (ax_x, ax_y) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    for gait in ("walk", "trot", "pace", "gallop"):
+        rec = ctx.record(gait, [(0.0, ctx.preset(gait))], seconds)
+        d = rec.position - rec.position[0]
+        metrics[gait] = {
+            "distance_x": _r(d[-1, 0], 3),
+            "lateral_deviation": _r(np.abs(d[:, 1]).max(), 3),
+            "yaw_change": _deg(rec.rpy[-1, 2] - rec.rpy[0, 2]),
+            "fell": rec.fell,
+            "fell_at": rec.fell_at,
+            "fall_reason": rec.fall_reason,
+            "mean_speed": _r(d[-1, 0] / seconds, 3),
+            "paper": paper.get(gait, {}),
+        }
+        label = "gallop (bound)" if gait == "gallop" else gait
+        ax_x.plot(rec.t, d[:, 0], label=label)
+        ax_y.plot(rec.t, d[:, 1], label=label)
+    ax_x.set_ylabel("CoG x [m]")
+    ax_y.set_ylabel("CoG y [m]")
+    ax_y.set_xlabel("t [s]")
+    ax_x.legend()
+    ax_x.set_title(f"{ctx.model.name}: Table 2 gaits, open loop")
+    for a in (ax_x, ax_y):
+        a.grid(alpha=0.3)
+    return {"metrics": metrics, "plots": [_save(fig, ctx.out, "gaits_cog.png")]}
+
+
+def _change_experiment(
+    ctx: Context, name: str, before: GaitParams, after: GaitParams, what: str
+) -> dict[str, Any]:
+    plt = _pyplot()
+    rec = ctx.record(name, [(0.0, before), (2.5, after)], 5.0)
+    # Skip the first and the switch's first half second: start-up and change transients.
+    metrics = {
+        "mean_speed_before": _r(rec.mean_speed(0.5, 2.5), 3),
+        "mean_speed_after": _r(rec.mean_speed(3.0, 5.0), 3),
+        "fell": rec.fell,
+        "change": what,
+    }
+    metrics["speed_ratio"] = (
+        _r(metrics["mean_speed_after"] / metrics["mean_speed_before"], 3)
+        if metrics["mean_speed_before"]
+        else None
+    )
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(rec.t, rec.position[:, 0] - rec.position[0, 0])
+    ax.axvline(2.5, ls="--", c="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("CoG x [m]")
+    ax.set_title(f"{ctx.model.name}: trot, {what} at t = 2.5 s")
+    ax.grid(alpha=0.3)
+    return {"metrics": metrics, "plots": [_save(fig, ctx.out, f"{name}_x.png")]}
+
+
+def exp_frequency(ctx: Context) -> dict[str, Any]:
+    """Trot, omega_sw 4 pi -> 6 pi at t = 2.5 s, S_L = 0.03 m (paper Fig. 9a)."""
+    base = ctx.preset("trot").replace(stride_length=0.03, omega_sw=4 * math.pi)
+    return _change_experiment(
+        ctx, "frequency", base, base.replace(omega_sw=6 * math.pi), "omega_sw 4 pi -> 6 pi"
+    )
+
+
+def exp_stride(ctx: Context) -> dict[str, Any]:
+    """Trot, S_L 0.03 -> 0.08 m at t = 2.5 s, omega_sw = 4 pi (paper Fig. 9b)."""
+    base = ctx.preset("trot").replace(stride_length=0.03, omega_sw=4 * math.pi)
+    return _change_experiment(
+        ctx, "stride", base, base.replace(stride_length=0.08), "S_L 0.03 -> 0.08 m"
+    )
+
+
+def exp_transition(ctx: Context) -> dict[str, Any]:
+    """Walk -> trot at t = 2.5 s (paper Fig. 4 and 10)."""
+    plt = _pyplot()
+    walk, trot = ctx.preset("walk"), ctx.preset("trot")
+    rec = ctx.record("transition", [(0.0, walk), (2.5, trot)], 5.0)
+    phase_time = pattern_settle_time(rec, "trot", 2.5)
+    z_time = vertical_settle_time(rec, 2.5, trot.cycle_period)
+    metrics = {
+        "transition_time": None if phase_time is None else _r(phase_time, 3),
+        "transition_time_from_cog_z": None if z_time is None else _r(z_time, 3),
+        "tolerance_rad": PATTERN_TOLERANCE,
+        "fell": rec.fell,
+        "paper": {"transition_time": "about 1 s ('a little more than one second')"},
+    }
+    fig, (ax_p, ax_z) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    for leg, name in enumerate(("RF", "LF", "RH", "LH")):
+        ax_p.plot(rec.t, rec.phase[:, leg], lw=0.9, label=name)
+    ax_z.plot(rec.t, rec.position[:, 2])
+    for a in (ax_p, ax_z):
+        a.axvline(2.5, ls="--", c="k", lw=0.8)
+        if phase_time is not None:
+            a.axvline(2.5 + phase_time, ls=":", c="r", lw=0.8)
+        a.grid(alpha=0.3)
+    ax_p.set_ylabel("phase [rad]")
+    ax_p.legend(ncol=4, fontsize=8)
+    ax_z.set_ylabel("CoG z [m]")
+    ax_z.set_xlabel("t [s]")
+    ax_p.set_title(f"{ctx.model.name}: walk -> trot at t = 2.5 s")
+    return {"metrics": metrics, "plots": [_save(fig, ctx.out, "transition.png")]}
+
+
+TURNS = ((1, 0.5), (-1, 0.5), (1, 1.0), (-1, 1.0))
+"""The four turns of the turning experiment: (direction d, radius r [m]), 3.75 s each."""
+
+
+def exp_turning(ctx: Context) -> dict[str, Any]:
+    """15 s, four turns alternating direction, radius 0.5 m then 1.0 m (paper Fig. 11)."""
+    plt = _pyplot()
+    trot = ctx.preset("trot")
+    seg = 15.0 / len(TURNS)
+    schedule = [
+        (k * seg, trot.replace(turn_direction=d, turn_radius=r)) for k, (d, r) in enumerate(TURNS)
+    ]
+    rec = ctx.record("turning", schedule, 15.0)
+    turns = []
+    for k, (d, r) in enumerate(TURNS):
+        # Measure each turn after a 0.5 s settling, over the rest of its segment.
+        w = rec.window(k * seg + 0.5, (k + 1) * seg)
+        yaw = rec.rpy[w, 2]
+        xy = rec.position[w, :2]
+        heading = float(yaw[-1] - yaw[0])
+        arc = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
+        turns.append(
+            {
+                "turn_direction": d,
+                "commanded_radius": r,
+                "heading_change_deg": _deg(heading),
+                "yaw_rate_deg_s": _deg(heading / (seg - 0.5)),
+                "achieved_radius": _r(arc / abs(heading), 3) if abs(heading) > 1e-3 else None,
+                "turned_the_commanded_way": bool(np.sign(heading) == d),
+            }
+        )
+    metrics = {
+        "turns": turns,
+        "fell": rec.fell,
+        "segment_seconds": seg,
+        "schedule": "d = +1, -1, +1, -1 at r = 0.5, 0.5, 1.0, 1.0 m",
+    }
+    fig, (ax_yaw, ax_xy) = plt.subplots(1, 2, figsize=(10, 4))
+    ax_yaw.plot(rec.t, np.degrees(rec.rpy[:, 2]))
+    for k in range(1, len(TURNS)):
+        ax_yaw.axvline(k * seg, ls="--", c="k", lw=0.8)
+    ax_yaw.set_xlabel("t [s]")
+    ax_yaw.set_ylabel("yaw [deg]")
+    ax_yaw.grid(alpha=0.3)
+    ax_xy.plot(rec.position[:, 0], rec.position[:, 1])
+    ax_xy.plot(rec.position[0, 0], rec.position[0, 1], "go")
+    ax_xy.set_aspect("equal", adjustable="datalim")
+    ax_xy.set_xlabel("x [m]")
+    ax_xy.set_ylabel("y [m]")
+    ax_xy.grid(alpha=0.3)
+    fig.suptitle(
+        f"{ctx.model.name}: four turns (d, r) = {', '.join(f'({d:+d}, {r})' for d, r in TURNS)}"
+    )
+    return {"metrics": metrics, "plots": [_save(fig, ctx.out, "turning.png")]}
+
+
+def exp_sidewalk(ctx: Context) -> dict[str, Any]:
+    """Trot with sidewalk direction 90 deg and 45 deg, 5 s each."""
+    plt = _pyplot()
+    trot = ctx.preset("trot")
+    metrics: dict[str, Any] = {}
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    for deg in (90.0, 45.0):
+        rec = ctx.record(
+            f"sidewalk_{deg:.0f}", [(0.0, trot.replace(direction=math.radians(deg)))], 5.0
+        )
+        d = rec.position[-1, :2] - rec.position[0, :2]
+        # Direction of travel in the start heading's frame (the body starts facing +x).
+        yaw0 = rec.rpy[0, 2]
+        travel = math.atan2(d[1], d[0]) - yaw0
+        metrics[f"direction_{deg:.0f}"] = {
+            "commanded_direction_deg": deg,
+            "travel_direction_deg": _deg(math.atan2(math.sin(travel), math.cos(travel))),
+            "distance": _r(np.hypot(*d), 3),
+            "heading_drift_deg": _deg(rec.rpy[-1, 2] - yaw0),
+            "fell": rec.fell,
+            "fall_reason": rec.fall_reason,
+        }
+        ax.plot(
+            rec.position[:, 0] - rec.position[0, 0],
+            rec.position[:, 1] - rec.position[0, 1],
+            label=f"ψ = {deg:.0f}°",
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{ctx.model.name}: sidewalk, 5 s each")
+    return {"metrics": metrics, "plots": [_save(fig, ctx.out, "sidewalk.png")]}
+
+
+EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
+    "gaits": exp_gaits,
+    "frequency": exp_frequency,
+    "stride": exp_stride,
+    "transition": exp_transition,
+    "turning": exp_turning,
+    "sidewalk": exp_sidewalk,
+}
+
+
+def run_experiment(
+    name: str,
+    model: RobotModel,
+    out: Path,
+    *,
+    backend_factory: BackendFactory,
+    backend_info: dict[str, Any],
+    seed: int | None = None,
+    presets: PresetLibrary | None = None,
+) -> dict[str, Any]:
+    """Run one experiment (or "all"), write metrics.json (and report.md for "all")."""
+    names = list(EXPERIMENTS) if name == "all" else [name]
+    if any(n not in EXPERIMENTS for n in names):
+        raise GaitlabError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)}, all)")
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {}
+    for n in names:
+        ctx = Context(model, backend_factory, out, presets or PresetLibrary(), seed)
+        result = EXPERIMENTS[n](ctx)
+        result["runs"] = ctx.runs
+        results[n] = result
+    doc = {
+        "gaitlab_version": __version__,
+        "experiment": name,
+        "robot": model.name,
+        "urdf": str(model.urdf_path),
+        "control_rate_hz": CONTROL_RATE,
+        "stand_up_seconds": STAND_UP_TIME,
+        "initial_oscillator_state": "pattern" if seed is None else "random",
+        "seed": seed,
+        "backend": backend_info,
+        "results": results if name == "all" else results[name],
+    }
+    atomic_write_text(out / "metrics.json", json.dumps(doc, indent=2, default=_json_default) + "\n")
+    if name == "all":
+        from gaitlab.app.report import write_report
+
+        write_report(out, doc)
+    return doc
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def summarize(name: str, doc: dict[str, Any]) -> str:
+    """A few lines for the terminal."""
+    results = doc["results"] if name == "all" else {name: doc["results"]}
+    lines = [
+        f"{doc['robot']}, {doc['control_rate_hz']:.0f} Hz, backend {doc['backend'].get('name')}"
+    ]
+    for exp, result in results.items():
+        lines.append(f"{exp}: {json.dumps(result['metrics'], default=_json_default)}")
+    return "\n".join(lines)
