@@ -22,11 +22,13 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -55,6 +57,12 @@ FALL_MIN_HEIGHT_FRACTION = 0.4
 """A body origin lower than this fraction of the body height is a fall."""
 MAX_CATCH_UP_TICKS = 5
 """In real-time mode, a loop this many ticks behind skips ahead instead of bursting."""
+HISTORY_TICKS = 1200
+"""Ticks of phase and contact history kept for observers (4 s at 300 Hz)."""
+GIL_SWITCH_INTERVAL = 2e-4
+"""Interpreter thread switch interval [s] while a real-time loop runs (Python's default: 5 ms)."""
+MIN_SPEED, MAX_SPEED = 0.05, 4.0
+"""Allowed real-time speed factors (simulated seconds per wall second)."""
 
 
 class RunMode(str, enum.Enum):
@@ -64,6 +72,8 @@ class RunMode(str, enum.Enum):
     RUNNING = "running"
     PAUSED = "paused"
     FALLEN = "fallen"
+    DISARMED = "disarmed"
+    """Hardware not armed (or e-stopped): nothing moves; targets track the measured pose."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +149,13 @@ class Runner:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._latest: RunnerSnapshot | None = None
+        self._speed = 1.0
+        self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(
+            maxlen=HISTORY_TICKS
+        )
+        self._pending_since: float | None = None
+        self.last_param_latency: float | None = None
+        """Wall time [s] from the last :meth:`set_params` to the tick that first used it."""
         self._reset_now()
 
     # -- inputs (any thread) ----------------------------------------------------------------
@@ -158,6 +175,7 @@ class Runner:
         prepared = self.generator.prepare(params)
         with self._pending_lock:
             self._pending = prepared
+            self._pending_since = time.perf_counter()
 
     def pause(self) -> None:
         """Stop walking: the stride shrinks to a standing pose, then the gait freezes."""
@@ -171,10 +189,62 @@ class Runner:
         """Back to the start pose (stand-up again), keeping the current parameters."""
         self._commands.put("reset")
 
+    def arm(self) -> None:
+        """Arm the hardware; the stand-up then starts from the measured pose."""
+        self._commands.put("arm")
+
+    def disarm(self) -> None:
+        """Disarm the hardware (simulators ignore it)."""
+        self._commands.put("disarm")
+
+    def estop(self) -> None:
+        """Emergency stop: executed at the start of the next tick, before anything else."""
+        self._commands.put("estop")
+
+    def clear_estop(self) -> None:
+        """Clear a latched e-stop; the robot stays disarmed."""
+        self._commands.put("clear_estop")
+
     @property
     def latest(self) -> RunnerSnapshot | None:
         """The newest snapshot (never blocks)."""
         return self._latest
+
+    @property
+    def speed(self) -> float:
+        """Real-time speed factor: simulated seconds per wall second (1 = real time)."""
+        return self._speed
+
+    def set_speed(self, factor: float) -> None:
+        """Run the real-time loop faster or slower than the wall clock (simulators only).
+
+        Raises:
+            GaitlabError: for a factor outside [0.05, 4], or a backend that is not simulated.
+        """
+        if not (MIN_SPEED <= factor <= MAX_SPEED):
+            raise GaitlabError(f"speed: {factor} outside [{MIN_SPEED}, {MAX_SPEED}]")
+        if factor != 1.0 and not self.backend.teleports:
+            raise GaitlabError("speed: real hardware runs in real time only")
+        self._speed = float(factor)
+
+    def history(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Recent ticks: times (T,), phases (T, 4), stance flags (T, 4) (phase < 0).
+
+        Safe to call from any thread; only ticks in which the gait ran are included.
+        """
+        for _ in range(5):
+            try:
+                rows = list(self._history)
+                break
+            except RuntimeError:  # appended to while copying: try again
+                continue
+        else:
+            rows = []
+        if not rows:
+            return np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4), dtype=bool)
+        t = np.array([r[0] for r in rows])
+        phase = np.array([r[1] for r in rows])
+        return t, phase, phase < 0.0
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -194,9 +264,16 @@ class Runner:
         self._crouch_height = crouch
         q0 = self._stance_pose(crouch)
         state = self.backend.reset(q0, base_height=crouch)
+        if not self.backend.teleports:
+            # Hardware cannot be placed: every motion starts from where the robot is.
+            q0 = state.q
+        self._stand_from = q0
         self._tick = 0
         self._stand_ticks = max(0, round(self.stand_up_time / self.backend.dt))
         self._mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
+        if self.backend.needs_arming and not self.backend.status.armed:
+            self._mode = RunMode.DISARMED
+        self._stand_tick0 = 0
         self._q_sent = q0
         self._overruns = 0
         self._ik_failures = 0
@@ -217,8 +294,11 @@ class Runner:
     def _apply_pending(self) -> None:
         with self._pending_lock:
             pending, self._pending = self._pending, None
+            since, self._pending_since = self._pending_since, None
         if pending is not None:
             self.generator.apply(pending)
+            if since is not None:
+                self.last_param_latency = time.perf_counter() - since
 
     def _handle_commands(self) -> None:
         while True:
@@ -234,18 +314,48 @@ class Runner:
                 self._ramp_target = 1.0
                 if self._mode == RunMode.PAUSED:
                     self._mode = RunMode.RUNNING
+            elif cmd in ("estop", "disarm"):
+                getattr(self.backend, cmd)()
+                if self.backend.needs_arming:
+                    self._mode = RunMode.DISARMED
+            elif cmd == "clear_estop":
+                self.backend.clear_estop()
+            elif cmd == "arm":
+                self._arm()
+
+    def _arm(self) -> None:
+        """Arm, then stand up from the measured pose (no jump), stride from zero."""
+        self.backend.arm()
+        if not self.backend.status.armed:
+            return
+        latest = self._latest
+        measured = latest.state.q if latest is not None else self._q_sent
+        self._stand_from = measured
+        self._q_sent = measured
+        self._stand_tick0 = self._tick
+        self._ramp, self._ramp_target = 0.0, 1.0
+        self.generator.set_amplitude(0.0)
+        self.generator.reset()
+        self._mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
 
     def step(self) -> RunnerSnapshot:
         """Run one control tick now (fast mode, or called by the real-time thread)."""
         self._handle_commands()
         self._apply_pending()
         sample = None
-        if self._mode == RunMode.STANDING_UP:
+        needs_arm = self.backend.needs_arming and self._mode != RunMode.DISARMED
+        if needs_arm and not self.backend.status.armed:  # e-stop, link loss, watchdog
+            self._mode = RunMode.DISARMED
+        if self._mode == RunMode.DISARMED:
+            latest = self._latest
+            q = latest.state.q if latest is not None else self._q_sent
+        elif self._mode == RunMode.STANDING_UP:
             q = self._stand_up_target()
         elif self._mode == RunMode.RUNNING:
             self._advance_ramp()
             sample = self.generator.step()
             q = self._safe_target(sample)
+            self._history.append((sample.t, sample.phase[0]))
             if self._ramp == 0.0 and self._ramp_target == 0.0:
                 self._mode = RunMode.PAUSED
         else:
@@ -253,7 +363,10 @@ class Runner:
         state = self.backend.step(q)
         self._q_sent = q
         self._tick += 1
-        if self._mode == RunMode.STANDING_UP and self._tick >= self._stand_ticks:
+        if (
+            self._mode == RunMode.STANDING_UP
+            and self._tick - self._stand_tick0 >= self._stand_ticks
+        ):
             self._mode = RunMode.RUNNING
         fall = self._detect_fall(state)
         if fall and self._fall is None:
@@ -271,8 +384,12 @@ class Runner:
         self.generator.set_amplitude(s * s * (3.0 - 2.0 * s))
 
     def _stand_up_target(self) -> np.ndarray:
-        s = min(1.0, (self._tick + 1) / self._stand_ticks)
+        s = min(1.0, (self._tick - self._stand_tick0 + 1) / self._stand_ticks)
         blend = s * s * (3.0 - 2.0 * s)  # smoothstep: zero speed at both ends
+        if not self.backend.teleports:
+            # Hardware: joint-space blend from the measured pose to the standing pose.
+            target = self._stance_pose(self._body_height)
+            return self._stand_from + (target - self._stand_from) * blend
         height = self._crouch_height + (self._body_height - self._crouch_height) * blend
         return self._stance_pose(height)
 
@@ -332,6 +449,9 @@ class Runner:
         """Run the loop in a background thread, locked to the wall clock."""
         if self._thread is not None:
             raise GaitlabError("runner already started")
+        # The GIL is handed between threads every 5 ms by default: longer than a 300 Hz tick,
+        # so a busy render or UI thread would make the control loop miss deadlines.
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL))
         self._stop.clear()
         self._thread = threading.Thread(
             target=self._realtime_loop, name="gaitlab-control", daemon=True
@@ -350,9 +470,8 @@ class Runner:
         return self._thread is not None and self._thread.is_alive()
 
     def _realtime_loop(self) -> None:
-        dt = self.backend.dt
         clock = time.monotonic
-        next_deadline = clock() + dt
+        next_deadline = clock() + self.backend.dt / self._speed
         window_start, window_ticks = clock(), 0
         while not self._stop.is_set():
             try:
@@ -362,6 +481,7 @@ class Runner:
                 latest = self._latest
                 if latest is not None:
                     self._latest = _with_error(latest, f"{type(exc).__name__}: {exc}")
+            dt = self.backend.dt / self._speed
             now = clock()
             if now > next_deadline:
                 self._overruns += 1

@@ -20,7 +20,7 @@ from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
 from gaitlab.errors import GaitlabError
 from gaitlab.robot.model import RobotModel
 
-__all__ = ["Backend", "BackendError", "RobotState", "quat_to_rpy"]
+__all__ = ["Backend", "BackendError", "BackendStatus", "RobotState", "quat_to_rpy"]
 
 
 class BackendError(GaitlabError):
@@ -60,11 +60,31 @@ class RobotState:
     """(4,) True where the foot touches the ground."""
     body_contact: bool = False
     """True if a link other than a foot (the body, a thigh, ...) touches the ground."""
+    battery_voltage: float | None = None
+    """Battery voltage [V] where the hardware reports it."""
+    faults: tuple[str, ...] = ()
+    """Active fault flags reported by the hardware (names), empty when all is well."""
 
     @property
     def rpy(self) -> np.ndarray:
         """(3,) roll, pitch, yaw of the base [rad]."""
         return quat_to_rpy(self.base_orientation)
+
+
+@dataclass(frozen=True)
+class BackendStatus:
+    """Safety and link state of a backend, for the UI. Simulators are always armed."""
+
+    armed: bool = True
+    """Joint targets are being executed."""
+    estopped: bool = False
+    """The emergency stop is latched (until cleared)."""
+    link_ok: bool = True
+    """The link to the robot is alive (always True for simulators)."""
+    message: str = ""
+    """Human-readable state ("armed", "link lost: no telemetry for 120 ms", ...)."""
+    stats: dict[str, float] = field(default_factory=dict)
+    """Link statistics (round-trip time, CRC errors, ...), empty for simulators."""
 
 
 class Backend(ABC):
@@ -78,6 +98,11 @@ class Backend(ABC):
     name: str = "backend"
     #: True if the backend simulates or measures real dynamics (the body can move, fall).
     has_physics: bool = False
+    #: True if :meth:`reset` can place the robot anywhere (simulators). Hardware cannot: its
+    #: reset only reads the measured pose, and the runner starts every motion from there.
+    teleports: bool = True
+    #: True if targets are executed only after :meth:`arm` (hardware).
+    needs_arming: bool = False
 
     def __init__(self, model: RobotModel, *, dt: float) -> None:
         if not dt > 0:
@@ -96,6 +121,26 @@ class Backend(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the simulator / port. Idempotent."""
+
+    # Safety controls. Simulators have nothing to arm: these are no-ops there. Hardware
+    # backends override them; they are called from the control thread only.
+
+    def arm(self) -> None:  # noqa: B027 - optional hook
+        """Start executing targets (hardware: from the measured pose)."""
+
+    def disarm(self) -> None:  # noqa: B027 - optional hook
+        """Stop executing targets; the hardware holds or relaxes as its firmware defines."""
+
+    def estop(self) -> None:  # noqa: B027 - optional hook
+        """Emergency stop: latch, remove drive, refuse targets until :meth:`clear_estop`."""
+
+    def clear_estop(self) -> None:  # noqa: B027 - optional hook
+        """Clear a latched emergency stop (the robot stays disarmed)."""
+
+    @property
+    def status(self) -> BackendStatus:
+        """Safety and link state."""
+        return BackendStatus(message=f"{self.name}: always armed")
 
     def __enter__(self) -> Backend:
         return self
