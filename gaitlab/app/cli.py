@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from gaitlab import __version__
+from gaitlab.app.serve import add_serve_arguments
 from gaitlab.core.params import PARAM_SPECS, GaitParams, parse_assignment
 from gaitlab.errors import GaitlabError
 
@@ -62,11 +63,21 @@ def _add_robot_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gaitlab",
-        description="Interactive CPG gait tuning for quadruped robots (Danilov & Diane 2022).",
+        description="Interactive CPG gait tuning for quadruped robots (Danilov & Diane 2022). "
+        "Without a command: `gaitlab serve` (PyBullet, A1, trot, http://127.0.0.1:8080).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"gaitlab {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    serve = sub.add_parser(
+        "serve",
+        help="serve the web tuning app (the default command)",
+        description="Serve the web app: the robot and its foot trajectories in the browser, every "
+        "parameter a slider, presets, teleop. Without arguments: PyBullet, A1, trot, "
+        "http://127.0.0.1:8080.",
+    )
+    add_serve_arguments(serve)
 
     trace = sub.add_parser(
         "trace",
@@ -93,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--only",
         action="append",
-        choices=["generator", "sim"],
+        choices=["generator", "sim", "ui"],
         help="run only these sections (repeatable; default all)",
     )
 
@@ -163,7 +174,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from gaitlab.app.bench import run_bench
     from gaitlab.robot.catalog import load_robot
 
-    sections = tuple(args.only) if args.only else ("generator", "sim")
+    sections = tuple(args.only) if args.only else ("generator", "sim", "ui")
     print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick, sections=sections)))
     return 0
 
@@ -208,7 +219,14 @@ def _cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from gaitlab.app.serve import run_serve
+
+    return run_serve(args)
+
+
 _COMMANDS = {
+    "serve": _cmd_serve,
     "trace": _cmd_trace,
     "bench": _cmd_bench,
     "experiment": _cmd_experiment,
@@ -218,10 +236,10 @@ _COMMANDS = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0].startswith("--") and argv[0] not in ("--help", "--version"):
+        argv.insert(0, "serve")  # plain `gaitlab` (or `gaitlab --port 9000`) serves the app
     args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
     try:
         return _COMMANDS[args.command](args)
     except GaitlabError as exc:

@@ -25,7 +25,7 @@ from gaitlab.core.trajectory import FootTrajectory
 from gaitlab.errors import ParameterError
 from gaitlab.robot.model import RobotModel
 
-__all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams"]
+__all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams", "preview_cycle"]
 
 DEFAULT_CONTROL_RATE = 300.0
 """Control rate of the paper's simulations [Hz]."""
@@ -275,17 +275,28 @@ class GaitGenerator:
         """One full cycle of every foot of robot ``robot`` under the current parameters."""
         if not 0 <= robot < self.num_robots:
             raise ParameterError(f"robot: index {robot} outside 0..{self.num_robots - 1}")
-        if samples < 2:
-            raise ParameterError("samples: need at least 2")
-        traj = self._coeffs.trajectory
-        phase = np.linspace(-np.pi, np.pi, samples)
-        grid = np.repeat(phase[:, None], NUM_LEGS, axis=1)
-        one = FootTrajectory(
-            num_robots=1,
-            stride_vectors=traj.stride_vectors[robot : robot + 1],
-            stride_height=traj.stride_height[robot : robot + 1],
-            p_idle=traj.p_idle[robot : robot + 1],
-        )
-        feet = one.feet(grid)
-        ik = self.model.ik.solve(feet)
-        return CyclePreview(phase=phase, feet=feet, ok=ik.reachable & ik.within_limits)
+        return preview_cycle(self.model, self.params[robot], samples=samples)
+
+
+def preview_cycle(model: RobotModel, params: GaitParams, *, samples: int = 96) -> CyclePreview:
+    """One full cycle of every foot for ``params``, sampled uniformly in phase, with IK flags.
+
+    Pure: it builds its own mapping coefficients, so a UI thread may call it while a control
+    loop steps a generator elsewhere.
+    """
+    if samples < 2:
+        raise ParameterError("samples: need at least 2")
+    trajectory = FootTrajectory.from_params(
+        stride_length=params.stride_length,
+        stride_height=params.stride_height,
+        direction=params.direction,
+        turn_radius=params.turn_radius,
+        turn_direction=params.turn_direction,
+        hip_length=model.hip_length_h,
+        foot_width=model.foot_width_b,
+        p_idle=model.neutral_feet(params.body_height),
+    )
+    phase = np.linspace(-np.pi, np.pi, samples)
+    feet = trajectory.feet(np.repeat(phase[:, None], NUM_LEGS, axis=1))
+    ik = model.ik.solve(feet)
+    return CyclePreview(phase=phase, feet=feet, ok=ik.reachable & ik.within_limits)

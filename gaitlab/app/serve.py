@@ -1,0 +1,122 @@
+"""``gaitlab serve`` (and plain ``gaitlab``): build a backend and a runner, serve the web app.
+
+Ctrl-C shuts down cleanly: the render loop and the control loop stop, the backend is closed
+(an e-stop is sent to real hardware first), and the port is freed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import logging
+import signal
+import sys
+import threading
+
+from gaitlab.errors import GaitlabError
+
+__all__ = ["add_serve_arguments", "run_serve"]
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("sim", "kinematic", "serial")
+
+
+def add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="sim",
+        help="sim: PyBullet physics (default); kinematic: no physics, joints follow instantly; "
+        "serial: real hardware (or `gaitlab emulate`) on --device",
+    )
+    p.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
+    p.add_argument(
+        "--preset", default="trot", metavar="NAME|PATH", help="initial preset (default trot)"
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free)")
+    p.add_argument("--device", help="serial port for --backend serial, e.g. /dev/ttyUSB0")
+    p.add_argument("--baud", type=int, default=1_000_000, help="serial baud rate (default 1000000)")
+    p.add_argument("--calibration", metavar="FILE.json", help="serial calibration file")
+    p.add_argument("--gui", action="store_true", help="also open PyBullet's own window (sim)")
+
+
+def _is_loopback(host: str) -> bool:
+    if host in ("localhost", ""):
+        return host == "localhost"
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def build_backend(args: argparse.Namespace, model):  # noqa: ANN001, ANN201
+    if args.backend == "kinematic":
+        from gaitlab.backends.kinematic import KinematicBackend
+
+        return KinematicBackend(model)
+    if args.backend == "sim":
+        from gaitlab.backends.pybullet_backend import PyBulletBackend
+
+        return PyBulletBackend(model, gui=args.gui)
+    if not args.device:
+        raise GaitlabError(
+            "--backend serial needs --device (see `gaitlab ports`, `gaitlab emulate`)"
+        )
+    from gaitlab.backends.serial_backend import SerialBackend
+
+    kwargs = {"baud": args.baud}
+    if args.calibration:
+        from gaitlab.backends.calibration import load_calibration
+
+        kwargs["calibration"] = load_calibration(args.calibration, model)
+    return SerialBackend(model, args.device, **kwargs)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from gaitlab.app.runner import Runner
+    from gaitlab.app.web import GaitlabApp
+    from gaitlab.robot.catalog import load_robot
+    from gaitlab.robot.generator import GaitGenerator
+    from gaitlab.robot.presets import PresetLibrary
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("websockets", "viser", "httpx"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    if not 0 <= args.port <= 65535:
+        raise GaitlabError(f"--port: {args.port} is not a port number")
+    library = PresetLibrary()
+    preset = library.resolve(args.preset)
+    model = load_robot(args.robot)
+    model.check_body_height(preset.params.body_height)
+    backend = build_backend(args, model)
+    try:
+        runner = Runner(GaitGenerator(model, preset.params), backend)
+        app = GaitlabApp(
+            runner, host=args.host, port=args.port, presets=library, preset_name=preset.name
+        )
+    except BaseException:
+        backend.close()
+        raise
+    if not _is_loopback(args.host):
+        print(
+            f"WARNING: serving on {args.host}: anyone who can reach this address can drive the robot.",
+            file=sys.stderr,
+        )
+    print(
+        f"gaitlab: {model.name}, backend {backend.name}, preset {preset.name}: open {app.url}",
+        flush=True,
+    )
+    stop = threading.Event()
+    # Explicit handlers: Ctrl-C and SIGTERM both end the loop below (even where a shell started
+    # us with SIGINT ignored), and shutdown then runs in this thread, in order.
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        app.close()
+        print("gaitlab: stopped", flush=True)
+    return 0
