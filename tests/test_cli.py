@@ -97,7 +97,7 @@ def test_minitaur_urdf_path_is_refused_with_what_is_missing(tmp_path):
 
 
 def test_bench_prints_json_with_the_required_keys(capsys):
-    assert main(["bench", "--quick"]) == 0
+    assert main(["bench", "--quick", "--only", "generator"]) == 0
     figures = json.loads(capsys.readouterr().out)
     for key in ("tick_us", "batch_size", "batch_tick_ms", "batch_ns_per_robot"):
         assert figures[key] > 0

@@ -93,8 +93,106 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
     }
 
 
+def _renice_chromium(niceness: int = 15) -> None:
+    """Lower the priority of this machine's chromium processes (the benchmark's browser).
+
+    A real user's browser runs on their own machine with a GPU; here it renders WebGL in
+    software on the same two cores as the server, and would otherwise measure the browser's
+    CPU hunger rather than the server.
+    """
+    import os
+    from pathlib import Path
+
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            if "chromium" in (proc / "comm").read_text():
+                for task in (proc / "task").iterdir():
+                    os.setpriority(os.PRIO_PROCESS, int(task.name), niceness)
+        except (OSError, ValueError):
+            continue
+
+
+def bench_ui(
+    model: RobotModel, *, quick: bool = False, nice_browser: bool = False
+) -> dict[str, float | int | str]:
+    """The web app with the PyBullet backend and one headless chromium connected.
+
+    ``ui_frame_cpu_ms``: CPU time of the server's render thread per rendered frame (30 Hz);
+    ``param_latency_ms``: median wall time from a parameter change to the first control tick
+    that uses it; ``control_overrun_pct``: share of 300 Hz ticks that missed their deadline
+    while the browser was connected.
+    """
+    import tempfile
+
+    from gaitlab.app.runner import Runner
+    from gaitlab.app.web import GaitlabApp
+    from gaitlab.app.web.screenshot import CHROMIUM_ARGS
+    from gaitlab.backends.pybullet_backend import PyBulletBackend
+
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return {"ui_error": "playwright is not installed (pip install playwright)"}
+    seconds = 4.0 if quick else 15.0
+    app = GaitlabApp(Runner(GaitGenerator(model, GaitParams()), PyBulletBackend(model)), port=0)
+    try:
+        with sync_playwright() as p:
+            context = p.chromium.launch_persistent_context(
+                tempfile.mkdtemp(),
+                executable_path="/usr/bin/chromium",
+                headless=True,
+                args=CHROMIUM_ARGS,
+            )
+            page = context.new_page()
+            page.goto(app.url)
+            if nice_browser:
+                _renice_chromium()
+            deadline = time.monotonic() + 30
+            while not app.server.get_clients() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(2.0)  # stand-up, first meshes
+            runner = app.runner
+            ticks0, overruns0 = runner.latest.tick, runner.latest.overruns
+            latencies = []
+            t_end = time.monotonic() + seconds
+            k = 0
+            while time.monotonic() < t_end:
+                k += 1
+                runner.set_params(GaitParams(stride_length=0.05 + 0.01 * (k % 3)))
+                t0 = time.monotonic()
+                while runner.last_param_latency is None or runner._pending is not None:
+                    if time.monotonic() - t0 > 1.0:
+                        break
+                    time.sleep(0.0005)
+                if runner.last_param_latency is not None:
+                    latencies.append(runner.last_param_latency)
+                time.sleep(0.2)
+            snap = runner.latest
+            ticks = snap.tick - ticks0
+            figures = {
+                "ui_frame_cpu_ms": round(app.frame_cpu_ms or float("nan"), 2),
+                "ui_frames_per_s": round(app.frames / max(1e-9, snap.t), 1),
+                "param_latency_ms": round(1000 * statistics.median(latencies), 2),
+                "param_latency_ms_max": round(1000 * max(latencies), 2),
+                "control_overrun_pct": round(
+                    100.0 * (snap.overruns - overruns0) / max(1, ticks), 2
+                ),
+                "control_rate_hz": round(snap.tick_rate, 1),
+                "ui_seconds_timed": seconds,
+            }
+            context.close()
+    finally:
+        app.close()
+    return figures
+
+
 def run_bench(
-    model: RobotModel, *, quick: bool = False, sections: tuple[str, ...] = ("generator", "sim")
+    model: RobotModel,
+    *,
+    quick: bool = False,
+    sections: tuple[str, ...] = ("generator", "sim", "ui"),
 ) -> dict[str, float | int | str]:
     """All benchmark figures (``sections`` picks a subset)."""
     figures: dict[str, float | int | str] = {}
@@ -102,4 +200,10 @@ def run_bench(
         figures.update(bench_generator(model, quick=quick))
     if "sim" in sections:
         figures.update(bench_simulation(model, quick=quick))
+    if "ui" in sections:
+        figures.update(bench_ui(model, quick=quick))
+        niced = bench_ui(model, quick=quick, nice_browser=True)
+        figures["control_overrun_pct_browser_niced"] = niced.get(
+            "control_overrun_pct", float("nan")
+        )
     return figures
