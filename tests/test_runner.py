@@ -175,3 +175,27 @@ def test_backend_interface_rejects_bad_targets(a1):
         backend.step(np.full((4, 3), np.nan))
     with pytest.raises(GaitlabError):
         backend.step(np.zeros(12))
+
+
+def test_calibration_jog_moves_one_joint_slowly_and_returns_before_walking(a1):
+    runner = make_runner(a1, stand_up_time=0.0)
+    runner.pause()
+    for _ in range(200):
+        held = runner.step()
+    assert held.mode == RunMode.PAUSED
+    jog = np.zeros((4, 3))
+    jog[0, 2] = 0.2  # RF knee
+    runner.set_jog(jog)
+    qs = [runner.step().q_target for _ in range(300)]
+    delta = np.array(qs) - held.q_target
+    assert np.abs(delta[..., [0, 1, 2], :][:, 1:]).max() == 0.0  # the other legs do not move
+    assert delta[-1, 0, 2] == pytest.approx(0.2)
+    assert np.abs(np.diff(delta[:, 0, 2])).max() <= 0.5 / 300 + 1e-12  # JOG_SPEED
+    runner.resume()
+    snaps = [runner.step() for _ in range(200)]
+    first_running = next(k for k, s in enumerate(snaps) if s.mode == RunMode.RUNNING)
+    assert first_running > 100  # 0.2 rad back at 0.5 rad/s takes 0.4 s
+    last_paused = snaps[first_running - 1].q_target
+    assert np.abs(last_paused - held.q_target).max() <= 0.5 / 300 + 1e-12  # one jog step away
+    with pytest.raises(GaitlabError):
+        runner.set_jog(np.full((4, 3), 1.0))

@@ -59,6 +59,10 @@ MAX_CATCH_UP_TICKS = 5
 """In real-time mode, a loop this many ticks behind skips ahead instead of bursting."""
 HISTORY_TICKS = 1200
 """Ticks of phase and contact history kept for observers (4 s at 300 Hz)."""
+MAX_JOG = 0.3
+"""Largest calibration jog of a joint [rad]."""
+JOG_SPEED = 0.5
+"""Speed at which a calibration jog is applied and removed [rad/s]."""
 GIL_SWITCH_INTERVAL = 2e-4
 """Interpreter thread switch interval [s] while a real-time loop runs (Python's default: 5 ms)."""
 MIN_SPEED, MAX_SPEED = 0.05, 4.0
@@ -145,7 +149,11 @@ class Runner:
         self.on_tick = on_tick
         self._pending: PreparedParams | None = None
         self._pending_lock = threading.Lock()
-        self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._commands: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
+        self._jog_target = np.zeros((4, 3))
+        self._jog_applied = np.zeros((4, 3))
+        self._held = np.zeros((4, 3))
+        self._resume_pending = False
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._latest: RunnerSnapshot | None = None
@@ -179,31 +187,48 @@ class Runner:
 
     def pause(self) -> None:
         """Stop walking: the stride shrinks to a standing pose, then the gait freezes."""
-        self._commands.put("pause")
+        self._commands.put(("pause", None))
 
     def resume(self) -> None:
         """Continue the gait after a pause."""
-        self._commands.put("resume")
+        self._commands.put(("resume", None))
 
     def reset(self) -> None:
         """Back to the start pose (stand-up again), keeping the current parameters."""
-        self._commands.put("reset")
+        self._commands.put(("reset", None))
 
     def arm(self) -> None:
         """Arm the hardware; the stand-up then starts from the measured pose."""
-        self._commands.put("arm")
+        self._commands.put(("arm", None))
 
     def disarm(self) -> None:
         """Disarm the hardware (simulators ignore it)."""
-        self._commands.put("disarm")
+        self._commands.put(("disarm", None))
 
     def estop(self) -> None:
         """Emergency stop: executed at the start of the next tick, before anything else."""
-        self._commands.put("estop")
+        self._commands.put(("estop", None))
 
     def clear_estop(self) -> None:
         """Clear a latched e-stop; the robot stays disarmed."""
-        self._commands.put("clear_estop")
+        self._commands.put(("clear_estop", None))
+
+    def reconnect(self, device: str | None = None) -> None:
+        """Reopen the hardware link (the robot stays disarmed until armed again)."""
+        self._commands.put(("reconnect", device))
+
+    def set_jog(self, offsets: np.ndarray | None) -> None:
+        """Calibration: joint offsets (4, 3) [rad] added to the held pose while paused.
+
+        Raises:
+            GaitlabError: non-finite offsets or any larger than :data:`MAX_JOG` rad.
+        """
+        jog = np.zeros((4, 3)) if offsets is None else np.asarray(offsets, dtype=float)
+        if jog.shape != (4, 3) or not np.all(np.isfinite(jog)):
+            raise GaitlabError("jog: expected finite offsets of shape (4, 3)")
+        if np.abs(jog).max() > MAX_JOG:
+            raise GaitlabError(f"jog: offsets are limited to {MAX_JOG} rad")
+        self._jog_target = jog.copy()
 
     @property
     def latest(self) -> RunnerSnapshot | None:
@@ -303,7 +328,7 @@ class Runner:
     def _handle_commands(self) -> None:
         while True:
             try:
-                cmd = self._commands.get_nowait()
+                cmd, arg = self._commands.get_nowait()
             except queue.Empty:
                 return
             if cmd == "reset":
@@ -313,7 +338,9 @@ class Runner:
             elif cmd == "resume":
                 self._ramp_target = 1.0
                 if self._mode == RunMode.PAUSED:
-                    self._mode = RunMode.RUNNING
+                    # Any calibration jog returns to zero first, then the gait continues.
+                    self._jog_target = np.zeros((4, 3))
+                    self._resume_pending = True
             elif cmd in ("estop", "disarm"):
                 getattr(self.backend, cmd)()
                 if self.backend.needs_arming:
@@ -322,6 +349,11 @@ class Runner:
                 self.backend.clear_estop()
             elif cmd == "arm":
                 self._arm()
+            elif cmd == "reconnect":
+                reconnect = getattr(self.backend, "reconnect", None)
+                if reconnect is not None:
+                    reconnect(arg)
+                self._mode = RunMode.DISARMED if self.backend.needs_arming else self._mode
 
     def _arm(self) -> None:
         """Arm, then stand up from the measured pose (no jump), stride from zero."""
@@ -358,8 +390,11 @@ class Runner:
             self._history.append((sample.t, sample.phase[0]))
             if self._ramp == 0.0 and self._ramp_target == 0.0:
                 self._mode = RunMode.PAUSED
+                self._held = q
         else:
             q = self._q_sent
+            if self._mode == RunMode.PAUSED:
+                q = self._paused_target()
         state = self.backend.step(q)
         self._q_sent = q
         self._tick += 1
@@ -373,6 +408,16 @@ class Runner:
             self._fall, self._mode = fall, RunMode.FALLEN
             log.warning("robot fell: %s", fall)
         return self._publish(sample, state, error=None)
+
+    def _paused_target(self) -> np.ndarray:
+        """The held pose plus the calibration jog, which moves at most JOG_SPEED."""
+        limit = JOG_SPEED * self.backend.dt
+        step = np.clip(self._jog_target - self._jog_applied, -limit, limit)
+        self._jog_applied = self._jog_applied + step
+        if self._resume_pending and not np.any(self._jog_applied):
+            self._resume_pending = False
+            self._mode = RunMode.RUNNING
+        return self._held + self._jog_applied
 
     def _advance_ramp(self) -> None:
         step = self.backend.dt / GAIT_RAMP_TIME
