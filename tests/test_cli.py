@@ -119,3 +119,45 @@ def test_presets_listing_and_help(capsys):
     for leg in LEG_NAMES:
         assert f"phase_{leg}" in help_text or "phase_RF" in help_text
     assert "stride_length" in help_text and "deg" in help_text
+
+
+def test_serve_starts_prints_its_url_and_stops_cleanly_on_ctrl_c():
+    import signal
+    import socket
+    import time
+    import urllib.request
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gaitlab.app.cli", "--backend", "kinematic", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        url = None
+        deadline = time.monotonic() + 60
+        while url is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if "open http://" in line:
+                url = line.rsplit("open ", 1)[1].strip()
+        assert url and url.startswith("http://127.0.0.1:")
+        port = int(url.rsplit(":", 1)[1])
+        with urllib.request.urlopen(url, timeout=10) as page:  # the web page is served
+            assert page.status == 200
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+    assert "Traceback" not in err
+    assert "stopped" in out
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+
+
+def test_serve_warns_when_binding_beyond_loopback():
+    from gaitlab.app.serve import _is_loopback
+
+    assert _is_loopback("127.0.0.1") and _is_loopback("localhost") and _is_loopback("::1")
+    assert not _is_loopback("0.0.0.0") and not _is_loopback("192.168.1.5")

@@ -82,3 +82,44 @@ def test_unreachable_targets_are_flagged_not_clipped(a1):
     flags = [gen.step() for _ in range(300)]
     assert any(not s.ok.all() for s in flags)
     assert all(np.isfinite(s.q).all() for s in flags)
+
+
+def _spec_values():
+    from hypothesis import strategies as st
+
+    from gaitlab.core.params import PARAM_SPECS
+
+    values = {}
+    for spec in PARAM_SPECS:
+        if spec.name in ("gait", "phase_offsets"):
+            continue
+        if spec.kind == "float":
+            low, high = spec.low, spec.high
+            if spec.name == "body_height":
+                low, high = 0.15, 0.35  # what the A1's legs can stand at
+            values[spec.name] = st.floats(low, high, allow_nan=False)
+        else:
+            values[spec.name] = st.sampled_from(spec.choices)
+    values["gait"] = st.sampled_from(["walk", "trot", "pace", "gallop"])
+    return st.fixed_dictionaries(values).map(lambda d: GaitParams(**d))
+
+
+def test_any_parameter_sequence_in_range_gives_finite_targets(a1):
+    """Every output of the whole generator stays finite for parameters inside the ranges, even
+    where the feet cannot reach (those are flagged)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    @settings(max_examples=25, deadline=None)
+    @given(sequence=st.lists(_spec_values(), min_size=1, max_size=3))
+    def check(sequence):
+        gen = GaitGenerator(a1, sequence[0], initial="random", seed=1)
+        for params in sequence:
+            gen.set_params(params)
+            for _ in range(40):
+                s = gen.step()
+                assert np.isfinite(s.phase).all() and np.isfinite(s.feet).all()
+                assert np.isfinite(s.q).all()
+                assert np.abs(gen.network.state).max() < 10
+
+    check()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import zipfile
@@ -44,8 +45,9 @@ def test_installed_wheel_finds_its_presets(wheel, tmp_path):
         "print(gaitlab.__file__); print(r.bundled_dir('presets'));"
         "print(','.join(PresetLibrary().bundled_names()))"
     )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run(
-        [py, "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path
+        [py, "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path, env=env
     ).stdout.split("\n")
     assert out[0].startswith(str(venv)), "the wheel, not the source tree, must be imported"
     assert "_bundled" in out[1]

@@ -139,6 +139,16 @@ class GaitlabApp:
         backend = self.runner.backend
         gui.add_markdown(f"**gaitlab** · {self.model.name} · backend `{backend.name}`")
         self._control_md = gui.add_markdown("Control: free — change any value to take it.")
+        if backend.needs_arming:
+            # Hardware: the e-stop sits above everything and works for every browser.
+            self._estop_btn = gui.add_button(
+                "E-STOP",
+                color="red",
+                icon=viser.Icon.HAND_STOP,
+                hint="Latches the emergency stop on the robot; works for everyone",
+            )
+            self._estop_btn.on_click(self._on_estop)
+            self._hw_md = gui.add_markdown("hardware: connecting…")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Gait"):
             self.panel = ParamPanel(gui, self._params, self._on_widget)
@@ -173,6 +183,9 @@ class GaitlabApp:
                     step=0.005,
                     initial_value=self._params.stride_length,
                 )
+        if backend.needs_arming:
+            with tabs.add_tab("Hardware"):
+                self._build_hardware_tab(gui)
         with tabs.add_tab("Presets"):
             self._preset_dd = gui.add_dropdown(
                 "Preset",
@@ -230,6 +243,68 @@ class GaitlabApp:
                 aspect=2.0,
             )
         self._update_cycle_text()
+
+    def _build_hardware_tab(self, gui: viser.GuiApi) -> None:
+        self.scene.enable_ghost()
+        with gui.add_folder("Safety"):
+            arm = gui.add_button("Arm (starts from the measured pose)", color="green")
+            disarm = gui.add_button("Disarm")
+            clear = gui.add_button("Clear e-stop (stays disarmed)")
+            arm.on_click(lambda e: self._command(e, self.runner.arm))
+            disarm.on_click(lambda e: self._command(e, self.runner.disarm))
+            clear.on_click(lambda e: self._command(e, self.runner.clear_estop))
+        with gui.add_folder("Connection"):
+            self._device_txt = gui.add_text(
+                "Port", initial_value=str(getattr(self.runner.backend, "device", ""))
+            )
+            reconnect = gui.add_button("Reconnect")
+            reconnect.on_click(
+                lambda e: self._command(
+                    e, lambda: self.runner.reconnect(str(self._device_txt.value) or None)
+                )
+            )
+            self._link_md = gui.add_markdown("")
+        ghost = gui.add_checkbox("Show commanded pose (ghost)", initial_value=True)
+        ghost.on_update(lambda e: self.scene.show_ghost(bool(e.target.value)))
+        with gui.add_folder("Calibration (paused, armed)", expand_by_default=False):
+            names = [
+                f"{leg} {j}: {name}"
+                for leg, joints in zip(LEG_NAMES, self.model.joint_names, strict=True)
+                for j, name in enumerate(joints)
+            ]
+            self._jog_joint = gui.add_dropdown("Joint", tuple(names), initial_value=names[0])
+            self._jog_step = gui.add_slider(
+                "Step [rad]", min=0.01, max=0.1, step=0.01, initial_value=0.05
+            )
+            minus, plus, zero = (
+                gui.add_button("− step"),
+                gui.add_button("+ step"),
+                gui.add_button("Back to zero offset"),
+            )
+            minus.on_click(lambda e: self._on_jog(e, -1.0))
+            plus.on_click(lambda e: self._on_jog(e, 1.0))
+            zero.on_click(lambda e: self._on_jog(e, 0.0))
+            self._jog_md = gui.add_markdown(
+                "Pause the gait, then move one joint at a time to check its direction and zero."
+            )
+        self._jog_offsets = np.zeros((4, 3))
+
+    @_guarded
+    def _on_estop(self, event: viser.GuiEvent) -> None:
+        self.runner.estop()  # anyone, always
+
+    @_guarded
+    def _on_jog(self, event: viser.GuiEvent, sign: float) -> None:
+        if not self._may_control(event.client):
+            return
+        index = tuple(self._jog_joint.options).index(self._jog_joint.value)
+        leg, joint = divmod(index, 3)
+        if sign == 0.0:
+            self._jog_offsets[leg, joint] = 0.0
+        else:
+            self._jog_offsets[leg, joint] += sign * float(self._jog_step.value)
+        self.runner.set_jog(self._jog_offsets)
+        self._jog_md.content = f"{self._jog_joint.value}: offset {self._jog_offsets[leg, joint]:+.2f} rad from the held pose (applied at 0.5 rad/s while paused)."
 
     # -- connections and the control lock --------------------------------------------------
 
@@ -574,6 +649,14 @@ class GaitlabApp:
         if not status.link_ok or status.estopped or not status.armed:
             lines.append(f"backend: {status.message}")
         self._status_md.content = "  \n".join(lines)
+        if self.runner.backend.needs_arming:
+            state = (
+                "E-STOP LATCHED" if status.estopped else ("armed" if status.armed else "disarmed")
+            )
+            link = "link ok" if status.link_ok else "**LINK LOST**"
+            self._hw_md.content = f"hardware: **{state}** · {link} · {status.message}"
+            stats = " · ".join(f"{k} {v:.3g}" for k, v in sorted(status.stats.items()))
+            self._link_md.content = stats or "no statistics yet"
 
     def _update_plots(self) -> None:
         t, phase, stance = self.runner.history()

@@ -29,6 +29,8 @@ LEG_COLORS = np.array(
 """One colour per leg (RF, LF, RH, LH)."""
 WARN_COLOR = np.array([255, 0, 255], dtype=np.uint8)
 """Unreachable parts of a trajectory."""
+GHOST_COLOR = (0.2, 0.55, 1.0, 0.35)
+"""RGBA of the commanded-pose ghost robot (hardware: the measured robot is drawn solid)."""
 TRAIL_SECONDS = 1.0
 """Length of the foot trails [s]."""
 GRID_SIZE = 8.0
@@ -124,6 +126,27 @@ class RobotScene:
         self._trail: collections.deque[np.ndarray] = collections.deque(maxlen=30)
         self._path_points: collections.deque[np.ndarray] = collections.deque(maxlen=PATH_POINTS)
         self.preview: CyclePreview | None = None
+        self._ghost: ViserUrdf | None = None
+        self._ghost_poser: _JointPoser | None = None
+
+    def enable_ghost(self) -> None:
+        """Show the commanded pose as a translucent second robot beside the measured one."""
+        if self._ghost is not None:
+            return
+        assert self.model.urdf_path is not None
+        self._server.scene.add_frame("/robot/ghost", show_axes=False)
+        self._ghost = ViserUrdf(
+            self._server,
+            load_visual_urdf(self.model.urdf_path),
+            root_node_name="/robot/ghost",
+            mesh_color_override=GHOST_COLOR,
+        )
+        self._ghost.update_cfg(np.zeros(len(self._ghost.get_actuated_joint_names())))
+        self._ghost_poser = _JointPoser.build(self._ghost, self.model)
+
+    def show_ghost(self, visible: bool) -> None:
+        if self._ghost is not None:
+            self._ghost.show_visual = visible
 
     def set_preview(self, preview: CyclePreview) -> None:
         """Draw one full cycle of every foot's commanded trajectory (body frame)."""
@@ -151,6 +174,11 @@ class RobotScene:
             self._joint_poser.pose(state.q)
         else:
             self.urdf.update_cfg(self.model.q_to_urdf(state.q))
+        if self._ghost is not None:
+            if self._ghost_poser is not None:
+                self._ghost_poser.pose(snap.q_target)
+            else:
+                self._ghost.update_cfg(self.model.q_to_urdf(snap.q_target))
         if snap.sample is not None:
             self._targets.points = snap.sample.feet[0].astype(np.float32)
         # Measured feet in the world, for the trails.
