@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -18,30 +16,18 @@ import pytest
 
 from gaitlab.app.runner import Runner
 from gaitlab.app.web import GaitlabApp
+from gaitlab.app.web.browser import CHROMIUM, headless_page
 from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.presets import PresetLibrary
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 playwright = pytest.importorskip("playwright.sync_api")
 if not os.path.exists(CHROMIUM):
     if os.environ.get("CI"):
         raise RuntimeError("CI must install Debian's chromium for the browser tests")
     pytest.skip("Debian chromium is not installed", allow_module_level=True)
 
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
 TIMEOUT_MS = 60_000
 
 
@@ -66,22 +52,9 @@ def app(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(app):
-    with playwright.sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="gaitlab-chromium-"),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=CHROMIUM_ARGS,
-            viewport={"width": 1280, "height": 800},
-            accept_downloads=True,
-        )
-        context.set_default_timeout(TIMEOUT_MS)
-        page = context.new_page()
-        page.goto(app.url)
-        wait_for(lambda: len(app.server.get_clients()) > 0, what="the browser to connect")
+    with headless_page(app, timeout=TIMEOUT_MS / 1000, accept_downloads=True) as page:
         page.wait_for_selector(f'[id="{uid(app.panel.handles["stride_length"])}"]')
         yield page
-        context.close()
 
 
 def uid(handle) -> str:

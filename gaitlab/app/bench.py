@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 
 from gaitlab.core.params import GaitParams
+from gaitlab.errors import GaitlabError
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.model import RobotModel
 
@@ -124,34 +125,17 @@ def bench_ui(
     that uses it; ``control_overrun_pct``: share of 300 Hz ticks that missed their deadline
     while the browser was connected.
     """
-    import tempfile
-
     from gaitlab.app.runner import Runner
     from gaitlab.app.web import GaitlabApp
-    from gaitlab.app.web.screenshot import CHROMIUM_ARGS
+    from gaitlab.app.web.browser import headless_page
     from gaitlab.backends.pybullet_backend import PyBulletBackend
 
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        return {"ui_error": "playwright is not installed (pip install playwright)"}
     seconds = 4.0 if quick else 15.0
     app = GaitlabApp(Runner(GaitGenerator(model, GaitParams()), PyBulletBackend(model)), port=0)
     try:
-        with sync_playwright() as p:
-            context = p.chromium.launch_persistent_context(
-                tempfile.mkdtemp(),
-                executable_path="/usr/bin/chromium",
-                headless=True,
-                args=CHROMIUM_ARGS,
-            )
-            page = context.new_page()
-            page.goto(app.url)
+        with headless_page(app):
             if nice_browser:
                 _renice_chromium()
-            deadline = time.monotonic() + 30
-            while not app.server.get_clients() and time.monotonic() < deadline:
-                time.sleep(0.05)
             time.sleep(2.0)  # stand-up, first meshes
             runner = app.runner
             ticks0, overruns0 = runner.latest.tick, runner.latest.overruns
@@ -182,7 +166,8 @@ def bench_ui(
                 "control_rate_hz": round(snap.tick_rate, 1),
                 "ui_seconds_timed": seconds,
             }
-            context.close()
+    except GaitlabError as exc:
+        return {"ui_error": str(exc)}
     finally:
         app.close()
     return figures

@@ -27,6 +27,7 @@ import dataclasses
 import enum
 import logging
 import math
+import os
 import queue
 import sys
 import threading
@@ -63,6 +64,8 @@ MAX_JOG = 0.3
 """Largest calibration jog of a joint [rad]."""
 JOG_SPEED = 0.5
 """Speed at which a calibration jog is applied and removed [rad/s]."""
+CONTROL_NICENESS = -10
+"""Niceness requested for the real-time control thread (lower = more CPU priority)."""
 GIL_SWITCH_INTERVAL = 2e-4
 """Interpreter thread switch interval [s] while a real-time loop runs (Python's default: 5 ms)."""
 MIN_SPEED, MAX_SPEED = 0.05, 4.0
@@ -514,7 +517,19 @@ class Runner:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def _raise_priority(self) -> None:
+        """Best effort: give the control thread a higher CPU priority than the rest (a browser
+        rendering on the same machine, the UI threads). Needs the right to lower niceness
+        (root or CAP_SYS_NICE); without it the loop runs at normal priority."""
+        if not hasattr(os, "setpriority"):
+            return
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), CONTROL_NICENESS)
+        except OSError:
+            log.debug("control thread priority unchanged (no permission)")
+
     def _realtime_loop(self) -> None:
+        self._raise_priority()
         clock = time.monotonic
         next_deadline = clock() + self.backend.dt / self._speed
         window_start, window_ticks = clock(), 0

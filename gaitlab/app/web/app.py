@@ -68,6 +68,26 @@ NEW_CLIENT_VIEW_FRAMES = 20
 _LEG_STROKES = ("#e6503c", "#3c8ce6", "#f0aa28", "#5abe5a")
 
 
+def _leg_plot(gui: viser.GuiApi, title: str, y_range: tuple[float, float], *, fill: bool) -> Any:
+    """A uPlot of one series per leg against time."""
+    series = [
+        {
+            "label": n,
+            "stroke": c,
+            "width": 2 if fill else 1.5,
+            **({"fill": c + "66"} if fill else {}),
+        }
+        for n, c in zip(LEG_NAMES, _LEG_STROKES, strict=True)
+    ]
+    return gui.add_uplot(
+        data=(np.zeros(2), *(np.zeros(2) for _ in LEG_NAMES)),
+        series=({"label": "t [s]"}, *series),
+        scales={"x": {"time": False, "auto": True}, "y": {"auto": False, "range": list(y_range)}},
+        title=title,
+        aspect=2.0,
+    )
+
+
 def _guarded(fn: Callable[..., None]) -> Callable[..., None]:
     """Wrap a UI callback: an exception is logged and shown, never propagated."""
 
@@ -210,37 +230,9 @@ class GaitlabApp:
             self._preset_md = gui.add_markdown("")
         with tabs.add_tab("Status"):
             self._status_md = gui.add_markdown("starting…")
-            self._phase_plot = gui.add_uplot(
-                data=(np.zeros(2), *(np.zeros(2) for _ in LEG_NAMES)),
-                series=(
-                    {"label": "t [s]"},
-                    *(
-                        {"label": n, "stroke": c, "width": 1.5}
-                        for n, c in zip(LEG_NAMES, _LEG_STROKES, strict=True)
-                    ),
-                ),
-                scales={
-                    "x": {"time": False, "auto": True},
-                    "y": {"auto": False, "range": [-3.3, 3.3]},
-                },
-                title="Oscillator phases [rad]",
-                aspect=2.0,
-            )
-            self._gait_plot = gui.add_uplot(
-                data=(np.zeros(2), *(np.zeros(2) for _ in LEG_NAMES)),
-                series=(
-                    {"label": "t [s]"},
-                    *(
-                        {"label": n, "stroke": c, "width": 2, "fill": c + "66"}
-                        for n, c in zip(LEG_NAMES, _LEG_STROKES, strict=True)
-                    ),
-                ),
-                scales={
-                    "x": {"time": False, "auto": True},
-                    "y": {"auto": False, "range": [-0.2, 4.0]},
-                },
-                title="Gait diagram: stance (filled) per leg, RF bottom",
-                aspect=2.0,
+            self._phase_plot = _leg_plot(gui, "Oscillator phases [rad]", (-3.3, 3.3), fill=False)
+            self._gait_plot = _leg_plot(
+                gui, "Gait diagram: stance (filled) per leg, RF bottom", (-0.2, 4.0), fill=True
             )
         self._update_cycle_text()
 
@@ -367,11 +359,13 @@ class GaitlabApp:
         Raises:
             GaitlabError: read-only client, or an invalid value; nothing changes.
         """
-        if not self.lock.may_control(client_id) and not (
-            client_id is not None and self.lock.take(client_id)
-        ):
-            raise GaitlabError(f"read-only: browser #{self.lock.holder} holds control")
+        self._require_control(client_id)
         return self._set_params(lambda p: p.replace(**changes))
+
+    def _require_control(self, client_id: int | None) -> None:
+        """Take control for ``client_id`` if free; raise if another browser holds it."""
+        if client_id is None or not self.lock.take(client_id):
+            raise GaitlabError(f"read-only: browser #{self.lock.holder} holds control")
 
     def _set_params(self, make: Callable[[GaitParams], GaitParams]) -> GaitParams:
         with self._edit_lock:
@@ -460,10 +454,7 @@ class GaitlabApp:
 
     def load_preset(self, client_id: int | None, preset: Preset) -> None:
         """Switch to ``preset`` (the gait moves to it smoothly: the oscillators are not reset)."""
-        if not self.lock.may_control(client_id) and not (
-            client_id is not None and self.lock.take(client_id)
-        ):
-            raise GaitlabError(f"read-only: browser #{self.lock.holder} holds control")
+        self._require_control(client_id)
         self._set_params(lambda _p: preset.params)
         self._preset_md.content = f"Loaded **{preset.name}**. {preset.description}"
 

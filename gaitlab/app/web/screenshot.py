@@ -1,32 +1,18 @@
 """A picture of the running app, for the README: ``python -m gaitlab.app.web.screenshot OUT``.
 
 It serves the default app (PyBullet, A1, trot) on a free port, opens it in headless Debian
-chromium through Playwright (``pip install playwright``; never ``playwright install``), lets
-the robot walk for a few seconds and saves the page as a PNG.
+chromium (:mod:`gaitlab.app.web.browser`), lets the robot walk for a few seconds and saves the
+page as a PNG.
 """
 
 from __future__ import annotations
 
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CHROMIUM_ARGS", "capture", "main"]
-
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
+__all__ = ["capture", "main"]
 
 
 def capture(page: Any, out: Path, *, settle: float = 2.0) -> Path:
@@ -39,10 +25,9 @@ def capture(page: Any, out: Path, *, settle: float = 2.0) -> Path:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     out = Path(argv[0] if argv else "screenshot.png")
-    from playwright.sync_api import sync_playwright
-
     from gaitlab.app.runner import Runner
     from gaitlab.app.web import GaitlabApp
+    from gaitlab.app.web.browser import headless_page
     from gaitlab.backends.pybullet_backend import PyBulletBackend
     from gaitlab.robot.catalog import load_robot
     from gaitlab.robot.generator import GaitGenerator
@@ -52,20 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     params = PresetLibrary().load("trot").params
     app = GaitlabApp(Runner(GaitGenerator(model, params), PyBulletBackend(model)), port=0)
     try:
-        with sync_playwright() as p:
-            context = p.chromium.launch_persistent_context(
-                tempfile.mkdtemp(),
-                executable_path="/usr/bin/chromium",
-                headless=True,
-                args=CHROMIUM_ARGS,
-                viewport={"width": 1280, "height": 800},
-            )
-            page = context.new_page()
-            page.goto(app.url)
-            while not app.server.get_clients():
-                time.sleep(0.1)
+        with headless_page(app) as page:
             capture(page, out, settle=6.0)
-            context.close()
     finally:
         app.close()
     print(f"wrote {out}")
