@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gaitlab.app.runner import RunMode, Runner
-from gaitlab.backends.base import Backend, RobotState
+from gaitlab.backends.base import Backend, BackendStatus, RobotState
 from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError
@@ -199,3 +199,24 @@ def test_calibration_jog_moves_one_joint_slowly_and_returns_before_walking(a1):
     assert np.abs(last_paused - held.q_target).max() <= 0.5 / 300 + 1e-12  # one jog step away
     with pytest.raises(GaitlabError):
         runner.set_jog(np.full((4, 3), 1.0))
+
+
+class _RefusingBackend(KinematicBackend):
+    needs_arming = True
+    teleports = False
+
+    def arm(self):
+        raise GaitlabError("cannot arm: link lost")
+
+    @property
+    def status(self):
+        return BackendStatus(armed=False, link_ok=False, message="link lost")
+
+
+def test_a_refused_backend_command_is_reported_and_the_loop_goes_on(a1):
+    runner = Runner(GaitGenerator(a1), _RefusingBackend(a1))
+    assert runner.step().mode == RunMode.DISARMED
+    runner.arm()
+    snap = runner.step()
+    assert snap.mode == RunMode.DISARMED and "cannot arm: link lost" in snap.error
+    assert runner.step().tick == snap.tick + 1

@@ -199,3 +199,29 @@ def test_fast_joint_poser_matches_viser_urdf_update(app):
     ref = [np.array(h.wxyz) for h in poser._handles]
     for a, b in zip(ours, ref, strict=True):
         assert min(np.abs(a - b).max(), np.abs(a + b).max()) < 1e-12
+
+
+def test_hardware_panel_arms_and_any_browser_can_e_stop(tmp_path):
+    from gaitlab.backends.emulator import FirmwareEmulator
+    from gaitlab.backends.serial_backend import SerialBackend
+
+    model = load_robot("a1")
+    emulator = FirmwareEmulator(model)
+    emulator.start()
+    try:
+        backend = SerialBackend(model, emulator.device)
+        app = GaitlabApp(Runner(GaitGenerator(model), backend), port=0)
+        try:
+            assert wait_for(lambda: app.runner.latest.mode.value == "disarmed")
+            app._command(SimpleNamespace(client=SimpleNamespace(client_id=1)), app.runner.arm)
+            assert wait_for(lambda: backend.status.armed, timeout=5.0)
+            assert wait_for(lambda: app.runner.latest.mode.value in ("standing_up", "running"))
+            # Browser 2 does not hold control, but the e-stop works for everyone.
+            app._on_estop(SimpleNamespace(client=SimpleNamespace(client_id=2)))
+            assert wait_for(lambda: backend.status.estopped, timeout=5.0)
+            assert wait_for(lambda: app.runner.latest.mode.value == "disarmed")
+            assert emulator.wait_for(lambda e: e.state.name == "ESTOP", timeout=5.0)
+        finally:
+            app.close()
+    finally:
+        emulator.stop()

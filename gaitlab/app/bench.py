@@ -177,7 +177,7 @@ def run_bench(
     model: RobotModel,
     *,
     quick: bool = False,
-    sections: tuple[str, ...] = ("generator", "sim", "ui"),
+    sections: tuple[str, ...] = ("generator", "sim", "ui", "serial"),
 ) -> dict[str, float | int | str]:
     """All benchmark figures (``sections`` picks a subset)."""
     figures: dict[str, float | int | str] = {}
@@ -185,6 +185,10 @@ def run_bench(
         figures.update(bench_generator(model, quick=quick))
     if "sim" in sections:
         figures.update(bench_simulation(model, quick=quick))
+    if "serial" in sections:
+        from gaitlab.backends.serial_bench import bench_serial
+
+        figures.update(bench_serial(quick))
     if "ui" in sections:
         figures.update(bench_ui(model, quick=quick))
         niced = bench_ui(model, quick=quick, nice_browser=True)

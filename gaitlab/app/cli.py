@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from gaitlab import __version__
+from gaitlab.app.serial_cli import SERIAL_COMMANDS, add_serial_commands
 from gaitlab.app.serve import add_serve_arguments
 from gaitlab.core.params import PARAM_SPECS, GaitParams, parse_assignment
 from gaitlab.errors import GaitlabError
@@ -97,14 +98,16 @@ def build_parser() -> argparse.ArgumentParser:
         "bench",
         help="print speed figures as JSON",
         description="Time the generator (CPG + mapping + IK) for one robot and a batch of 4096, "
-        "and the full simulation loop against bare PyBullet stepping; print one JSON object.",
+        "the simulation loop against bare PyBullet stepping, the serial link against the "
+        "firmware emulator on a pty, and the web app with one headless browser; print one "
+        "JSON object.",
     )
     bench.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     bench.add_argument(
         "--only",
         action="append",
-        choices=["generator", "sim", "ui"],
+        choices=["generator", "sim", "ui", "serial"],
         help="run only these sections (repeatable; default all)",
     )
 
@@ -131,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="start the oscillators from random states with this seed (default: on the pattern)",
     )
+
+    add_serial_commands(sub)
 
     presets = sub.add_parser("presets", help="list the available presets")
     presets.add_argument("--show", metavar="NAME", help="print one preset's file")
@@ -174,7 +179,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from gaitlab.app.bench import run_bench
     from gaitlab.robot.catalog import load_robot
 
-    sections = tuple(args.only) if args.only else ("generator", "sim", "ui")
+    sections = tuple(args.only) if args.only else ("generator", "sim", "serial", "ui")
     print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick, sections=sections)))
     return 0
 
@@ -231,6 +236,7 @@ _COMMANDS = {
     "bench": _cmd_bench,
     "experiment": _cmd_experiment,
     "presets": _cmd_presets,
+    **SERIAL_COMMANDS,
 }
 
 

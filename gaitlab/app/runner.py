@@ -165,6 +165,7 @@ class Runner:
             maxlen=HISTORY_TICKS
         )
         self._pending_since: float | None = None
+        self._command_error: str | None = None
         self.last_param_latency: float | None = None
         """Wall time [s] from the last :meth:`set_params` to the tick that first used it."""
         self._reset_now()
@@ -334,29 +335,40 @@ class Runner:
                 cmd, arg = self._commands.get_nowait()
             except queue.Empty:
                 return
-            if cmd == "reset":
-                self._reset_now()
-            elif cmd == "pause":
-                self._ramp_target = 0.0
-            elif cmd == "resume":
-                self._ramp_target = 1.0
-                if self._mode == RunMode.PAUSED:
-                    # Any calibration jog returns to zero first, then the gait continues.
-                    self._jog_target = np.zeros((4, 3))
-                    self._resume_pending = True
-            elif cmd in ("estop", "disarm"):
-                getattr(self.backend, cmd)()
-                if self.backend.needs_arming:
-                    self._mode = RunMode.DISARMED
-            elif cmd == "clear_estop":
-                self.backend.clear_estop()
-            elif cmd == "arm":
-                self._arm()
-            elif cmd == "reconnect":
-                reconnect = getattr(self.backend, "reconnect", None)
-                if reconnect is not None:
-                    reconnect(arg)
-                self._mode = RunMode.DISARMED if self.backend.needs_arming else self._mode
+            try:
+                self._execute(cmd, arg)
+                self._command_error = None
+            except GaitlabError as exc:
+                # A refused command (arm with the link down, ...) is reported, not raised: the
+                # loop goes on, and the robot stays in the safe state the backend chose.
+                self._command_error = f"{cmd}: {exc}"
+                log.warning("%s", self._command_error)
+
+    def _execute(self, cmd: str, arg: object) -> None:
+        """Run one queued command (in the control thread)."""
+        if cmd == "reset":
+            self._reset_now()
+        elif cmd == "pause":
+            self._ramp_target = 0.0
+        elif cmd == "resume":
+            self._ramp_target = 1.0
+            if self._mode == RunMode.PAUSED:
+                # Any calibration jog returns to zero first, then the gait continues.
+                self._jog_target = np.zeros((4, 3))
+                self._resume_pending = True
+        elif cmd in ("estop", "disarm"):
+            getattr(self.backend, cmd)()
+            if self.backend.needs_arming:
+                self._mode = RunMode.DISARMED
+        elif cmd == "clear_estop":
+            self.backend.clear_estop()
+        elif cmd == "arm":
+            self._arm()
+        elif cmd == "reconnect":
+            reconnect = getattr(self.backend, "reconnect", None)
+            if reconnect is not None:
+                reconnect(arg)
+            self._mode = RunMode.DISARMED if self.backend.needs_arming else self._mode
 
     def _arm(self) -> None:
         """Arm, then stand up from the measured pose (no jump), stride from zero."""
@@ -476,7 +488,7 @@ class Runner:
             ik_failures=self._ik_failures,
             amplitude=float(np.mean(self.generator.amplitude)),
             fall=self._fall,
-            error=error,
+            error=error or self._command_error,
         )
         self._latest = snap
         if self.on_tick is not None:

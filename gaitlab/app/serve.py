@@ -64,13 +64,18 @@ def build_backend(args: argparse.Namespace, model):  # noqa: ANN001, ANN201
         raise GaitlabError(
             "--backend serial needs --device (see `gaitlab ports`, `gaitlab emulate`)"
         )
+    from gaitlab.backends.calibration import default_calibration_path, load_calibration
     from gaitlab.backends.serial_backend import SerialBackend
 
     kwargs = {"baud": args.baud}
-    if args.calibration:
-        from gaitlab.backends.calibration import load_calibration
-
-        kwargs["calibration"] = load_calibration(args.calibration, model)
+    calibration = args.calibration or default_calibration_path(model)
+    if args.calibration or default_calibration_path(model).is_file():
+        kwargs["calibration"] = load_calibration(calibration, model)
+        log.info("calibration: %s", calibration)
+    else:
+        log.warning(
+            "no calibration file at %s: using the URDF limits and zero offsets", calibration
+        )
     return SerialBackend(model, args.device, **kwargs)
 
 
