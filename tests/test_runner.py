@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -220,3 +221,28 @@ def test_a_refused_backend_command_is_reported_and_the_loop_goes_on(a1):
     snap = runner.step()
     assert snap.mode == RunMode.DISARMED and "cannot arm: link lost" in snap.error
     assert runner.step().tick == snap.tick + 1
+
+
+class _TippingBackend(KinematicBackend):
+    """A 'physical' backend whose body rolls over after 0.5 s."""
+
+    has_physics = True
+
+    def step(self, q_target):
+        state = super().step(q_target)
+        if self._t < 0.5:
+            return state
+        angle = np.radians(70.0)  # roll about x
+        wxyz = np.array([np.cos(angle / 2), np.sin(angle / 2), 0.0, 0.0])
+        return dataclasses.replace(state, base_orientation=wxyz)
+
+
+def test_a_fall_is_detected_and_stops_the_gait(a1):
+    runner = Runner(GaitGenerator(a1), _TippingBackend(a1), stand_up_time=0.2)
+    snaps = [runner.step() for _ in range(300)]
+    fallen = [s for s in snaps if s.fall]
+    assert fallen and fallen[0].t == pytest.approx(0.5, abs=0.01)
+    assert "roll 70 deg" in fallen[0].fall
+    assert snaps[-1].mode == RunMode.FALLEN
+    held = snaps[-1].q_target
+    np.testing.assert_array_equal(runner.step().q_target, held)  # the gait no longer moves

@@ -53,7 +53,9 @@ CROUCH_FRACTION = 0.7
 GAIT_RAMP_TIME = 0.5
 """The stride grows from nothing to full (and shrinks back on pause) over this time [s]."""
 FALL_MAX_TILT = math.radians(60.0)
-"""Roll or pitch beyond this [rad] is a fall."""
+"""A body z axis tilted from the vertical by more than this [rad] (roll, pitch or both) is a
+fall."""
+_COS_MAX_TILT = math.cos(FALL_MAX_TILT)
 FALL_MIN_HEIGHT_FRACTION = 0.4
 """A body origin lower than this fraction of the body height is a fall."""
 MAX_CATCH_UP_TICKS = 5
@@ -435,6 +437,8 @@ class Runner:
         return self._held + self._jog_applied
 
     def _advance_ramp(self) -> None:
+        if self._ramp == self._ramp_target:
+            return  # steady: nothing to change this tick
         step = self.backend.dt / GAIT_RAMP_TIME
         if self._ramp < self._ramp_target:
             self._ramp = min(self._ramp_target, self._ramp + step)
@@ -463,8 +467,11 @@ class Runner:
     def _detect_fall(self, state: RobotState) -> str | None:
         if not self.backend.has_physics:
             return None
-        roll, pitch, _ = state.rpy
-        if abs(roll) > FALL_MAX_TILT or abs(pitch) > FALL_MAX_TILT:
+        _, x, y, _ = state.base_orientation
+        # cos(angle between body z and world z) = 1 - 2 (x^2 + y^2). A roll or a pitch beyond
+        # the limit tilts the body z axis at least that much, so this also catches both.
+        if 1.0 - 2.0 * (x * x + y * y) < _COS_MAX_TILT:
+            roll, pitch, _ = state.rpy
             return f"tilted: roll {math.degrees(roll):.0f} deg, pitch {math.degrees(pitch):.0f} deg"
         if state.base_position[2] < FALL_MIN_HEIGHT_FRACTION * self._body_height:
             return f"body too low: {state.base_position[2]:.3f} m"
@@ -486,7 +493,7 @@ class Runner:
             overruns=self._overruns,
             tick_rate=self._rate,
             ik_failures=self._ik_failures,
-            amplitude=float(np.mean(self.generator.amplitude)),
+            amplitude=_mean_amplitude(self.generator.amplitude),
             fall=self._fall,
             error=error or self._command_error,
         )
@@ -567,6 +574,10 @@ class Runner:
             if delay > 0:
                 self._stop.wait(delay)
             next_deadline += dt
+
+
+def _mean_amplitude(amplitude: float | np.ndarray) -> float:
+    return amplitude if isinstance(amplitude, float) else float(np.mean(amplitude))
 
 
 def _with_error(snap: RunnerSnapshot, error: str) -> RunnerSnapshot:
