@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from gaitlab import __version__
@@ -18,7 +18,7 @@ from gaitlab.app.serve import add_serve_arguments
 from gaitlab.core.params import PARAM_SPECS, GaitParams, parse_assignment
 from gaitlab.errors import GaitlabError
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "main", "run_command"]
 
 EXIT_USAGE = 2
 
@@ -246,8 +246,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not argv or argv[0].startswith("--") and argv[0] not in ("--help", "--version"):
         argv.insert(0, "serve")  # plain `gaitlab` (or `gaitlab --port 9000`) serves the app
     args = parser.parse_args(argv)
+    return run_command(_COMMANDS[args.command], args)
+
+
+def run_command(handler: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run a command handler: an expected failure is one line on stderr and exit status 2."""
     try:
-        return _COMMANDS[args.command](args)
+        return handler(args)
     except GaitlabError as exc:
         print(f"gaitlab: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -12,8 +12,6 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 
-from gaitlab.errors import GaitlabError
-
 __all__ = ["SERIAL_COMMANDS", "add_serial_commands", "main", "run_emulate", "run_ports"]
 
 EXIT_USAGE = 2
@@ -113,13 +111,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gaitlab", description="gaitlab serial commands")
     add_serial_commands(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
     args = parser.parse_args(argv)
-    try:
-        return args.handler(args)
-    except GaitlabError as exc:
-        print(f"gaitlab: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return 130
+    from gaitlab.app.cli import run_command  # the shared error handling (cli imports us)
+
+    return run_command(args.handler, args)
 
 
 if __name__ == "__main__":
