@@ -161,3 +161,51 @@ def test_serve_warns_when_binding_beyond_loopback():
 
     assert _is_loopback("127.0.0.1") and _is_loopback("localhost") and _is_loopback("::1")
     assert not _is_loopback("0.0.0.0") and not _is_loopback("192.168.1.5")
+
+
+def test_the_readme_hardware_path_emulate_then_serve_serial():
+    """`gaitlab emulate` in one terminal, `gaitlab serve --backend serial --device D` in another."""
+    import signal
+    import time
+    import urllib.request
+
+    emulate = subprocess.Popen(
+        [sys.executable, "-m", "gaitlab.app.cli", "emulate"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    serve = None
+    try:
+        device = emulate.stdout.readline().strip()
+        assert device.startswith("/dev/")
+        serve = subprocess.Popen(
+            [sys.executable, "-m", "gaitlab.app.cli", "serve", "--backend", "serial",
+             "--device", device, "--port", "0"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        url = None
+        deadline = time.monotonic() + 60
+        while url is None and time.monotonic() < deadline:
+            line = serve.stdout.readline()
+            if not line and serve.poll() is not None:
+                break
+            if "open http://" in line:
+                url = line.rsplit("open ", 1)[1].strip()
+        assert url, serve.stderr.read() if serve.poll() is not None else "no URL printed"
+        assert "backend serial" in line
+        with urllib.request.urlopen(url, timeout=10) as page:
+            assert page.status == 200
+        serve.send_signal(signal.SIGINT)
+        _, err = serve.communicate(timeout=30)
+        assert serve.returncode == 0 and "Traceback" not in err
+    finally:
+        for proc in (serve, emulate):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
