@@ -178,18 +178,7 @@ class GaitGenerator:
             offsets=offsets,
             num_robots=n,
         )
-        idle = np.array([self.model.neutral_feet(p.body_height) for p in plist])
-        trajectory = FootTrajectory.from_params(
-            stride_length=column("stride_length"),
-            stride_height=column("stride_height"),
-            direction=column("direction"),
-            turn_radius=column("turn_radius"),
-            turn_direction=column("turn_direction"),
-            hip_length=self.model.hip_length_h,
-            foot_width=self.model.foot_width_b,
-            p_idle=idle,
-            num_robots=n,
-        )
+        trajectory = _foot_trajectory(self.model, plist)
         return PreparedParams(params=plist, cpg=cpg, trajectory=trajectory)
 
     # -- state ------------------------------------------------------------------------------
@@ -286,17 +275,27 @@ def preview_cycle(model: RobotModel, params: GaitParams, *, samples: int = 96) -
     """
     if samples < 2:
         raise ParameterError("samples: need at least 2")
-    trajectory = FootTrajectory.from_params(
-        stride_length=params.stride_length,
-        stride_height=params.stride_height,
-        direction=params.direction,
-        turn_radius=params.turn_radius,
-        turn_direction=params.turn_direction,
-        hip_length=model.hip_length_h,
-        foot_width=model.foot_width_b,
-        p_idle=model.neutral_feet(params.body_height),
-    )
+    trajectory = _foot_trajectory(model, (params,))
     phase = np.linspace(-np.pi, np.pi, samples)
     feet = trajectory.feet(np.repeat(phase[:, None], NUM_LEGS, axis=1))
     ik = model.ik.solve(feet)
     return CyclePreview(phase=phase, feet=feet, ok=ik.reachable & ik.within_limits)
+
+
+def _foot_trajectory(model: RobotModel, plist: Sequence[GaitParams]) -> FootTrajectory:
+    """Mapping-function coefficients for one parameter set per robot, on ``model``."""
+
+    def column(name: str) -> np.ndarray:
+        return np.array([getattr(p, name) for p in plist], dtype=float)
+
+    return FootTrajectory.from_params(
+        stride_length=column("stride_length"),
+        stride_height=column("stride_height"),
+        direction=column("direction"),
+        turn_radius=column("turn_radius"),
+        turn_direction=column("turn_direction"),
+        hip_length=model.hip_length_h,
+        foot_width=model.foot_width_b,
+        p_idle=np.array([model.neutral_feet(p.body_height) for p in plist]),
+        num_robots=len(plist),
+    )

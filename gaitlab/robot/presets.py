@@ -22,7 +22,6 @@ parameters, bit for bit.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -184,9 +183,6 @@ def _preset_from_doc(doc: Any, *, source: str, fallback_name: str | None) -> Pre
     values = doc.get("params")
     if not isinstance(values, dict):
         raise PresetError(f"{source}: params: expected an object of parameter values")
-    for key, value in values.items():
-        if isinstance(value, float) and not math.isfinite(value):
-            raise PresetError(f"{source}: params.{key}: value must be finite")
     params = params_from_display(values)
     return Preset(name=name, params=params, description=description, source=source)
 

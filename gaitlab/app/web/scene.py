@@ -8,12 +8,14 @@ body. Trails of the measured feet and the body's path on the ground are in the w
 from __future__ import annotations
 
 import collections
+import io
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import viser
 import yourdfpy
+from viser import transforms
 from viser.extras import ViserUrdf
 
 from gaitlab.app.runner import RunnerSnapshot
@@ -73,7 +75,6 @@ def load_visual_urdf(path: Path) -> yourdfpy.URDF:
                     link.remove(element)
     # Meshes are found relative to the URDF's directory, as in the original file.
     text = ET.tostring(tree.getroot(), encoding="unicode")
-    import io
 
     def handler(fname: str) -> str:
         return yourdfpy.filename_handler_magic(fname, dir=str(path.parent))
@@ -273,6 +274,4 @@ class _JointPoser:
 
 def tf_wxyz(rotation: np.ndarray) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation matrix."""
-    from viser import transforms
-
     return transforms.SO3.from_matrix(rotation).wxyz
