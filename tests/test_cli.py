@@ -125,6 +125,7 @@ def test_serve_starts_prints_its_url_and_stops_cleanly_on_ctrl_c():
     import signal
     import socket
     import time
+    import urllib.parse
     import urllib.request
 
     proc = subprocess.Popen(
@@ -141,7 +142,7 @@ def test_serve_starts_prints_its_url_and_stops_cleanly_on_ctrl_c():
             if "open http://" in line:
                 url = line.rsplit("open ", 1)[1].strip()
         assert url and url.startswith("http://127.0.0.1:")
-        port = int(url.rsplit(":", 1)[1])
+        port = urllib.parse.urlsplit(url).port
         with urllib.request.urlopen(url, timeout=10) as page:  # the web page is served
             assert page.status == 200
         proc.send_signal(signal.SIGINT)
@@ -157,7 +158,7 @@ def test_serve_starts_prints_its_url_and_stops_cleanly_on_ctrl_c():
 
 
 def test_serve_warns_when_binding_beyond_loopback():
-    from gaitlab.app.serve import _is_loopback
+    from gaitlab.app.web.access import is_loopback_host as _is_loopback
 
     assert _is_loopback("127.0.0.1") and _is_loopback("localhost") and _is_loopback("::1")
     assert not _is_loopback("0.0.0.0") and not _is_loopback("192.168.1.5")
@@ -167,6 +168,7 @@ def test_the_readme_hardware_path_emulate_then_serve_serial():
     """`gaitlab emulate` in one terminal, `gaitlab serve --backend serial --device D` in another."""
     import signal
     import time
+    import urllib.parse
     import urllib.request
 
     emulate = subprocess.Popen(
@@ -186,16 +188,17 @@ def test_the_readme_hardware_path_emulate_then_serve_serial():
             stderr=subprocess.PIPE,
             text=True,
         )  # fmt: skip
-        url = None
+        url, printed = None, ""
         deadline = time.monotonic() + 60
         while url is None and time.monotonic() < deadline:
             line = serve.stdout.readline()
+            printed += line
             if not line and serve.poll() is not None:
                 break
             if "open http://" in line:
                 url = line.rsplit("open ", 1)[1].strip()
         assert url, serve.stderr.read() if serve.poll() is not None else "no URL printed"
-        assert "backend serial" in line
+        assert "backend serial" in printed
         with urllib.request.urlopen(url, timeout=10) as page:
             assert page.status == 200
         serve.send_signal(signal.SIGINT)

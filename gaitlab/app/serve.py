@@ -7,12 +7,12 @@ Ctrl-C shuts down cleanly: the render loop and the control loop stop, the backen
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import logging
 import signal
 import sys
 import threading
 
+from gaitlab.app.web.access import TOKEN_ENV, is_loopback_host
 from gaitlab.errors import GaitlabError
 
 __all__ = ["add_serve_arguments", "run_serve"]
@@ -34,21 +34,28 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--preset", default="trot", metavar="NAME|PATH", help="initial preset (default trot)"
     )
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1, this machine only); any other address, or '' "
+        "for all interfaces, requires the access token printed at start-up "
+        f"(fix it with ${TOKEN_ENV})",
+    )
+    p.add_argument(
+        "--port", type=int, default=8080, help="port (default 8080; 0 = any free; in use = error)"
+    )
+    p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="another web origin (http://HOST:PORT) whose pages may open the app's websocket, "
+        "for example a reverse proxy (repeatable; default: only the app's own page)",
+    )
     p.add_argument("--device", help="serial port for --backend serial, e.g. /dev/ttyUSB0")
     p.add_argument("--baud", type=int, default=1_000_000, help="serial baud rate (default 1000000)")
     p.add_argument("--calibration", metavar="FILE.json", help="serial calibration file")
     p.add_argument("--gui", action="store_true", help="also open PyBullet's own window (sim)")
-
-
-def _is_loopback(host: str) -> bool:
-    if host in ("localhost", ""):
-        return host == "localhost"
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def build_backend(args: argparse.Namespace, model):  # noqa: ANN001, ANN201
@@ -99,20 +106,26 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         runner = Runner(GaitGenerator(model, preset.params), backend)
         app = GaitlabApp(
-            runner, host=args.host, port=args.port, presets=library, preset_name=preset.name
+            runner,
+            host=args.host,
+            port=args.port,
+            presets=library,
+            preset_name=preset.name,
+            allow_origins=args.allow_origin,
         )
     except BaseException:
         backend.close()
         raise
-    if not _is_loopback(args.host):
+    print(f"gaitlab: {model.name}, backend {backend.name}, preset {preset.name}", flush=True)
+    print(f"gaitlab: listening on {', '.join(app.bound_addresses())}", flush=True)
+    if not is_loopback_host(args.host):
         print(
-            f"WARNING: serving on {args.host}: anyone who can reach this address can drive the robot.",
+            "WARNING: reachable from other machines. Anyone with the URL below (it holds the "
+            "access token) can drive the robot: share it only with people who may.",
             file=sys.stderr,
         )
-    print(
-        f"gaitlab: {model.name}, backend {backend.name}, preset {preset.name}: open {app.url}",
-        flush=True,
-    )
+    for url in app.urls():
+        print(f"gaitlab: open {url}", flush=True)
     stop = threading.Event()
     # Explicit handlers: Ctrl-C and SIGTERM both end the loop below (even where a shell started
     # us with SIGINT ignored), and shutdown then runs in this thread, in order.

@@ -13,18 +13,23 @@ to a stop in place. Stop works for everyone, always.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import ipaddress
 import logging
 import math
+import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import viser
 
 from gaitlab.app.runner import Runner, RunnerSnapshot
+from gaitlab.app.web import viser_guard
+from gaitlab.app.web.access import AccessPolicy
 from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.lock import ControlLock
 from gaitlab.app.web.scene import RobotScene
@@ -35,6 +40,7 @@ from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError, PresetError
 from gaitlab.robot.generator import preview_cycle
 from gaitlab.robot.presets import (
+    MAX_PRESET_BYTES,
     Preset,
     PresetExistsError,
     PresetLibrary,
@@ -107,9 +113,16 @@ class GaitlabApp:
 
     Args:
         runner: the control loop (built with the backend of the caller's choice).
-        host, port: where to serve; port 0 picks a free port (see :attr:`port`).
+        host, port: where to serve; port 0 picks a free port (see :attr:`port`). A port in
+            use is an error (viser alone would silently take the next one).
         presets: the preset library (bundled + the user's).
         preset_name: name shown for the initial parameters.
+        allow_origins: web origins besides the server's own that may open the page's websocket
+            (see :mod:`gaitlab.app.web.access`).
+        token: access token; default: none on loopback, a random one otherwise.
+
+    Raises:
+        GaitlabError: the port is in use, or the page could not be protected.
     """
 
     def __init__(
@@ -120,6 +133,8 @@ class GaitlabApp:
         port: int = 8080,
         presets: PresetLibrary | None = None,
         preset_name: str = "trot",
+        allow_origins: Sequence[str] = (),
+        token: str | None = None,
     ) -> None:
         self.runner = runner
         self.model = runner.generator.model
@@ -135,7 +150,16 @@ class GaitlabApp:
         self.last_error: str = ""
         self._followed: dict[int, int] = {}
 
-        self.server = viser.ViserServer(host=host, port=port, label="gaitlab", verbose=False)
+        self.server = viser_guard.start_server(
+            host,
+            port,
+            make_policy=lambda bound: AccessPolicy.for_server(
+                host, bound, allow_origins=allow_origins, token=token
+            ),
+            max_upload_bytes=MAX_PRESET_BYTES,
+            notify=self._notify_dropped,
+        )
+        self.access = viser_guard.policy_of(self.server.get_port())
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.server.initial_camera.position = CAMERA_POSITION
         self.server.initial_camera.look_at = CAMERA_LOOK_AT
@@ -543,6 +567,15 @@ class GaitlabApp:
         if client is not None:
             client.add_notification("gaitlab", message, color="red", auto_close_seconds=8.0)
 
+    def _notify_dropped(self, client_id: int, message: str) -> None:
+        """A browser's message was refused (bad value, oversize upload): tell that browser."""
+        self.last_error = message
+        client = self.server.get_clients().get(client_id)
+        if client is not None:
+            client.add_notification(
+                "Refused, nothing changed", message, color="red", auto_close_seconds=8.0
+            )
+
     # -- rendering ---------------------------------------------------------------------------
 
     def pause_rendering(self) -> None:
@@ -558,7 +591,9 @@ class GaitlabApp:
         cpu_total, cpu_frames = 0.0, 0
         while not self._stop.is_set():
             deadline += period
-            if not self._render_paused.is_set():
+            # Nobody watching: no scene updates (they cost a quarter of a core); a browser
+            # that connects gets the current scene from viser's replay, then live frames.
+            if not self._render_paused.is_set() and self.server.get_clients():
                 c0 = time.thread_time()
                 try:
                     self._render_frame()
@@ -593,7 +628,12 @@ class GaitlabApp:
         if not self._follow.value:
             return
         target = np.array([*snap.state.base_position[:2], CAMERA_LOOK_AT[2]])
-        for client_id, client in self.server.get_clients().items():
+        clients = self.server.get_clients()
+        for gone in self._followed.keys() - clients.keys():
+            # A browser that left while this frame was being drawn (the disconnect callback
+            # runs on another thread): forget it here too, or churn would leave entries.
+            self._followed.pop(gone, None)
+        for client_id, client in clients.items():
             camera = client.camera
             look_at = np.asarray(camera.look_at, dtype=float)
             seen = self._followed.get(client_id, 0)
@@ -666,8 +706,26 @@ class GaitlabApp:
 
     @property
     def url(self) -> str:
+        """The address to open on this machine (with the access token, if one is required)."""
         host = self.server.get_host()
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+        return self.access.url("127.0.0.1" if host in ("0.0.0.0", "", "::") else host)
+
+    def urls(self) -> list[str]:
+        """Every address to open the page at: this machine's, and for a server on all
+        interfaces, the host name and addresses other machines may use."""
+        host = self.server.get_host()
+        if host not in ("0.0.0.0", "", "::"):
+            return [self.url]
+        names = [socket.gethostname()]
+        with contextlib.suppress(OSError):
+            for *_, sockaddr in socket.getaddrinfo(names[0], None, type=socket.SOCK_STREAM):
+                if not ipaddress.ip_address(sockaddr[0]).is_loopback:
+                    names.append(sockaddr[0])
+        return [self.url, *(self.access.url(n) for n in dict.fromkeys(names))]
+
+    def bound_addresses(self) -> list[str]:
+        """``host:port`` of every socket the server listens on, as the OS reports them."""
+        return viser_guard.bound_addresses(self.port)
 
     def close(self) -> None:
         """Stop rendering, the control loop (e-stop on hardware) and the server. Idempotent."""
@@ -681,3 +739,4 @@ class GaitlabApp:
         finally:
             self.runner.backend.close()
             self.server.stop()
+            viser_guard.unregister_policy(self.port)

@@ -1,0 +1,38 @@
+"""A minimal viser client for tests: a websocket that speaks viser's messages, no browser."""
+
+from __future__ import annotations
+
+import msgspec
+import viser
+import websockets.sync.client
+from viser import _messages as viser_messages
+
+SUBPROTOCOL = f"viser-v{viser.__version__}"
+CAMERA = viser_messages.ViewerCameraMessage(
+    wxyz=(1.0, 0.0, 0.0, 0.0),
+    position=(0.6, -0.8, 0.5),
+    fov=1.0,
+    near=0.01,
+    far=100.0,
+    image_height=800,
+    image_width=1280,
+    look_at=(0.0, 0.0, 0.15),
+    up_direction=(0.0, 0.0, 1.0),
+)
+"""The first message a browser sends; viser counts a client as connected after it."""
+
+
+def encode(message) -> bytes:
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def connect(port: int, origin: str | None, *, headers=None):
+    """A websocket to the app on ``port`` with this ``Origin`` (None: like a program)."""
+    return websockets.sync.client.connect(
+        f"ws://127.0.0.1:{port}/",
+        origin=origin,
+        subprotocols=[SUBPROTOCOL],
+        additional_headers=headers,
+        open_timeout=10,
+        max_size=None,  # the scene (meshes) comes in one large message
+    )
