@@ -8,6 +8,7 @@ __all__ = [
     "PresetError",
     "RobotModelError",
     "KinematicsError",
+    "OutputFileError",
 ]
 
 
@@ -29,3 +30,9 @@ class RobotModelError(GaitlabError):
 
 class KinematicsError(GaitlabError):
     """A kinematic query is malformed (wrong shapes, unknown layout)."""
+
+
+class OutputFileError(GaitlabError, OSError):
+    """A file cannot be written: not a regular file (device, FIFO, socket, directory), a
+    missing directory, no permission, a full disk. Also an ``OSError``, so code that catches
+    ``OSError`` around a write keeps working."""

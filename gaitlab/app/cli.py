@@ -153,7 +153,7 @@ def _resolve_params(preset: str, overrides: Sequence[str]) -> GaitParams:
 
 
 def _cmd_trace(args: argparse.Namespace) -> int:
-    from gaitlab.app.trace import run_trace, write_trace_csv
+    from gaitlab.app.trace import stream_trace_csv
     from gaitlab.robot.catalog import load_robot
 
     if not args.seconds > 0 or not args.rate > 0:
@@ -163,9 +163,10 @@ def _cmd_trace(args: argparse.Namespace) -> int:
     params = _resolve_params(args.preset, args.overrides)
     model = load_robot(args.robot)
     model.check_body_height(params.body_height)
-    result = run_trace(model, params, seconds=args.seconds, rate=args.rate)
-    write_trace_csv(args.out, result)
-    print(f"wrote {len(result.table)} ticks of {params.gait} on {model.name} to {args.out}")
+    # Streams the rows to a temporary file beside --out (constant memory); --out appears only
+    # when the trace is complete. A bad --out fails before the first tick.
+    result = stream_trace_csv(args.out, model, params, seconds=args.seconds, rate=args.rate)
+    print(f"wrote {result.ticks} ticks of {params.gait} on {model.name} to {args.out}")
     if result.failed_ticks:
         print(
             f"warning: {result.failed_ticks} ticks had unreachable foot targets or joint-limit "
@@ -213,13 +214,9 @@ def _cmd_presets(args: argparse.Namespace) -> int:
     if args.show:
         print(preset_to_json(lib.resolve(args.show)), end="")
         return 0
-    for name in lib.names():
-        where = "bundled" if lib.is_bundled(name) else "user"
-        try:
-            desc = lib.load(name).description
-        except GaitlabError as exc:
-            desc = f"(invalid: {exc})"
-        print(f"{name:16s} {where:8s} {desc}")
+    for entry in lib.entries():  # a bad file is listed with its reason; the status stays 0
+        desc = entry.description if entry.error is None else f"(invalid: {entry.error})"
+        print(f"{entry.name:16s} {entry.kind:8s} {desc}")
     print(f"user presets: {lib.user_dir}")
     return 0
 

@@ -356,6 +356,7 @@ def save_calibration(calibration: Calibration, path: str | os.PathLike[str]) -> 
         CalibrationError: the file cannot be written.
     """
     try:
-        atomic_write_text(path, calibration.to_json())
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot write the calibration ({exc})") from None
+        # A calibration folder is gaitlab's own data folder: create it (as before).
+        atomic_write_text(path, calibration.to_json(), create_parents=True)
+    except OSError as exc:  # an OutputFileError, whose message names the path
+        raise CalibrationError(f"calibration not saved: {exc}") from None
