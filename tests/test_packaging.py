@@ -35,10 +35,27 @@ def test_wheel_contains_presets_and_web_assets(wheel):
     assert "gaitlab = gaitlab.app.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
 
 
+def _venv_seeing_this_environment(venv: Path) -> Path:
+    """A new venv whose own site-packages come first, then the packages of the environment
+    running the tests (numpy, yourdfpy, ...), so the wheel installs with --no-deps and no
+    network. ``--system-site-packages`` would not do: run from inside a virtual environment
+    it exposes the base interpreter's packages, not that environment's."""
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    py = venv / "bin" / "python"
+    own = subprocess.run(
+        [py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True, capture_output=True, text=True,
+    ).stdout.strip()  # fmt: skip
+    # Plain directories on sys.path, after the venv's own: their .pth files (such as the
+    # editable install of this source tree) are not processed, so the wheel is what imports.
+    outer = [p for p in sys.path if p.endswith("site-packages") and Path(p).is_dir()]
+    (Path(own) / "outer_environment.pth").write_text("\n".join(outer) + "\n")
+    return py
+
+
 def test_installed_wheel_finds_its_presets(wheel, tmp_path):
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
-    py = venv / "bin" / "python"
+    py = _venv_seeing_this_environment(venv)
     subprocess.run([py, "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True)
     code = (
         "import gaitlab, gaitlab.resources as r; from gaitlab.robot.presets import PresetLibrary;"
