@@ -353,7 +353,7 @@ def test_unplugged_device_is_reported_quickly_and_never_raises(make_emulator, ma
     assert states  # step() kept returning states
     backend.disarm()
     backend.estop()  # safety calls never raise on a dead link either
-    with pytest.raises(BackendError, match="cannot arm: link lost"):
+    with pytest.raises(BackendError, match="cannot arm: not connected: link lost"):
         backend.arm()
 
 
@@ -366,9 +366,10 @@ def test_reconnect_after_the_device_vanished_is_disarmed(make_emulator, make_bac
     emulator.disappear()
     assert wait_until(lambda: not backend.status.link_ok)
     replacement = make_emulator()
-    backend.reconnect(replacement.device)
+    backend.reconnect(replacement.device)  # returns at once; the I/O thread connects
+    assert wait_until(lambda: backend.status.link_ok)
     status = backend.status
-    assert status.link_ok and not status.armed and not status.estopped
+    assert not status.armed and not status.estopped
     drive(backend, 0.1, sway(q0))
     assert not replacement.applied_targets and replacement.state == State.IDLE
     backend.arm()
@@ -387,8 +388,9 @@ def test_an_estop_pressed_while_the_link_is_down_survives_the_reconnect(
     backend.estop()  # cannot reach the firmware now
     replacement = make_emulator()
     backend.reconnect(replacement.device)
-    assert backend.status.estopped
-    assert wait_until(lambda: replacement.state == State.ESTOP)
+    assert backend.status.estopped  # still latched while connecting...
+    assert wait_until(lambda: replacement.state == State.ESTOP)  # ...and sent once connected
+    assert wait_until(lambda: backend.status.link_ok)
     with pytest.raises(BackendError, match="e-stop"):
         backend.arm()
     backend.clear_estop()
@@ -426,7 +428,8 @@ def test_rebooted_firmware_needs_a_reconnect_and_comes_back_disarmed(make_emulat
     emulator.reboot()  # no telemetry until a new handshake
     assert wait_until(lambda: not backend.status.link_ok, timeout=0.5)
     backend.reconnect()
-    assert backend.status.link_ok and not backend.status.armed
+    assert wait_until(lambda: backend.status.link_ok)
+    assert not backend.status.armed
     assert emulator.handshake_ok and emulator.state == State.IDLE
 
 
@@ -447,7 +450,7 @@ def test_targets_beyond_the_limits_are_clamped_and_reported(model, make_emulator
     assert "FR_upper_joint" in backend.last_clamp and "upper limit" in backend.last_clamp
     assert "clamped" in backend.status.message
     lower, upper, _ = emulator.limits
-    for _, raw in emulator.applied_targets:
+    for _, raw in list(emulator.applied_targets):  # a copy: the emulator may still append
         q = p.decode_angles(raw)
         assert np.all(q >= lower - p.ANGLE_LSB) and np.all(q <= upper + p.ANGLE_LSB)
     assert emulator.stats["targets_clamped"] == 0  # the host's clamp matched the firmware's

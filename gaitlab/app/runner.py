@@ -222,7 +222,9 @@ class Runner:
         self._commands.put(("clear_estop", None))
 
     def reconnect(self, device: str | None = None) -> None:
-        """Reopen the hardware link (the robot stays disarmed until armed again)."""
+        """Reopen the hardware link (the robot stays disarmed until armed again). The control
+        loop keeps ticking while the backend connects; ``latest.state`` and the backend's
+        status show the link as it is."""
         self._commands.put(("reconnect", device))
 
     def set_jog(self, offsets: np.ndarray | None) -> None:
@@ -369,9 +371,9 @@ class Runner:
         elif cmd == "arm":
             self._arm()
         elif cmd == "reconnect":
-            reconnect = getattr(self.backend, "reconnect", None)
-            if reconnect is not None:
-                reconnect(arg)
+            # Returns at once: the backend connects in its own thread, and until its status
+            # says the link is up, arming is refused and nothing is sent.
+            self.backend.reconnect(None if arg is None else str(arg))
             self._mode = RunMode.DISARMED if self.backend.needs_arming else self._mode
 
     def _arm(self) -> None:

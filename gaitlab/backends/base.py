@@ -137,6 +137,10 @@ class Backend(ABC):
     def clear_estop(self) -> None:  # noqa: B027 - optional hook
         """Clear a latched emergency stop (the robot stays disarmed)."""
 
+    def reconnect(self, device: str | None = None) -> None:  # noqa: B027 - optional hook
+        """Reopen the link to the robot (to ``device`` if given) without blocking the caller;
+        :attr:`status` tells when it is up. The robot is disarmed afterwards."""
+
     @property
     def status(self) -> BackendStatus:
         """Safety and link state."""

@@ -389,8 +389,14 @@ class FirmwareEmulator:
             self._boot()
 
     def stall(self, seconds: float) -> None:
-        """Hang the firmware for ``seconds``: it reads, writes and computes nothing meanwhile."""
+        """Hang the firmware for ``seconds``: it reads, writes and computes nothing meanwhile
+        (the host can still write into the pty: an unresponsive device, not a missing one)."""
         self._stall_until = time.monotonic() + float(seconds)
+        self._wake()
+
+    def resume(self) -> None:
+        """End a :meth:`stall` now; the firmware then reads what the host wrote meanwhile."""
+        self._stall_until = 0.0
         self._wake()
 
     @property
@@ -498,7 +504,7 @@ class FirmwareEmulator:
         while not (self._stop_requested or self._disappear_requested):
             now = clock()
             if now < self._stall_until:
-                self._sleep_until(self._stall_until)
+                self._sleep_while_stalled()
                 last_tick = clock()  # a hung MCU's clock keeps running; its loop does not
                 next_tick = last_tick
                 continue
@@ -544,9 +550,9 @@ class FirmwareEmulator:
         if self._disappear_requested or self._stop_requested:
             self._close_fds()
 
-    def _sleep_until(self, t: float) -> None:
+    def _sleep_while_stalled(self) -> None:
         while not (self._stop_requested or self._disappear_requested):
-            remaining = t - time.monotonic()
+            remaining = self._stall_until - time.monotonic()  # re-read: resume() ends it early
             if remaining <= 0:
                 return
             with contextlib.suppress(OSError, ValueError):

@@ -18,9 +18,15 @@ backend adds the host's half:
   a CPU-busy thread from ~5 ms to ~0.2 ms on this machine (``switch_interval=None`` leaves it).
 * Telemetry watchdog: no telemetry for ``link_timeout`` (100 ms by default) and the link is
   declared lost: streaming stops, the backend disarms itself, :attr:`status` says why. A port
-  error (unplugged adapter) does the same and never raises into the caller;
-  :meth:`~SerialBackend.reconnect` opens the port again. Whatever happened, the robot is
-  disarmed afterwards until :meth:`~SerialBackend.arm` is called again: never re-armed by itself.
+  error (unplugged adapter) does the same and never raises into the caller.
+* Connecting never blocks the control loop: each connection is a session whose own thread opens
+  the port, does the handshake and then runs the I/O loop. :meth:`~SerialBackend.reconnect`
+  returns at once; :attr:`status` says "connecting to ...", then either "connected" or why not
+  (``link_ok`` is True only between a completed handshake and the next link loss). Only the
+  constructor waits for its first session, so that a port that cannot be opened or firmware
+  that does not answer is an error there. Whatever happened, the robot is disarmed afterwards
+  until :meth:`~SerialBackend.arm` is called again: never re-armed by itself; an e-stop latched
+  on the host is sent again after every handshake.
 * :meth:`~SerialBackend.arm` starts from the measured pose: the rate limiter is seeded from the
   telemetry, so the first targets move away from where the joints are, at most at the speed
   limit (the firmware seeds its own setpoint the same way).
@@ -31,9 +37,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import math
-import os
 import queue
-import select
 import sys
 import threading
 import time
@@ -50,6 +54,7 @@ from gaitlab.backends import protocol as p
 from gaitlab.backends.base import Backend, BackendError, BackendStatus, RobotState
 from gaitlab.backends.calibration import Calibration, default_calibration
 from gaitlab.backends.protocol import ErrorCode, State
+from gaitlab.backends.serial_port import PortWaker, open_port, port_fd, write_all
 from gaitlab.robot.model import RobotModel
 
 __all__ = [
@@ -96,9 +101,6 @@ MAX_WIRE_SHARE = 0.6
 STATS_MAX_AGE = 0.1
 """:attr:`SerialBackend.status` carries statistics at most this old [s]."""
 
-_POLL_INTERVAL = 1e-3
-"""Read polling period [s] for ports without a file descriptor (URL handlers, Windows)."""
-
 _BITS_PER_BYTE = 10
 
 
@@ -139,47 +141,42 @@ class _Command:
         self.done.set()
 
 
-class _Waker:
-    """Lets the control thread wake the I/O thread that waits for bytes on the port."""
+SESSION_JOIN_TIMEOUT = 2.0
+"""A new session waits at most this long [s] for the previous one's thread to let go of the
+port (its waits wake at once on cancellation; writes are bounded by ``write_timeout``)."""
 
-    def __init__(self, port: serial.SerialBase) -> None:
-        try:
-            fd = port.fileno()
-        except (AttributeError, NotImplementedError, OSError, ValueError):
-            fd = None
-        self.fd: int | None = fd if isinstance(fd, int) and fd >= 0 else None
-        self._event = threading.Event()
-        self._r = self._w = -1
-        if self.fd is not None:
-            self._r, self._w = os.pipe()
-            os.set_blocking(self._r, False)
-            os.set_blocking(self._w, False)
 
-    def notify(self) -> None:
-        if self._w >= 0:
-            with contextlib.suppress(OSError):
-                os.write(self._w, b"\x01")
-        else:
-            self._event.set()
+@dataclass(eq=False)
+class _Session:
+    """One connection: open the port, handshake, then the I/O loop, all in one thread that owns
+    the port. A reconnection cancels it and starts another; a session that is no longer the
+    backend's current one never changes the backend's state again."""
 
-    def wait(self, timeout: float) -> None:
-        """Until bytes arrive on the port, :meth:`notify` is called, or ``timeout`` [s]."""
-        timeout = max(0.0, timeout)
-        if self.fd is None:
-            self._event.wait(min(timeout, _POLL_INTERVAL))
-            self._event.clear()
-            return
-        ready, _, _ = select.select([self.fd, self._r], [], [], timeout)
-        if self._r in ready:
-            with contextlib.suppress(OSError):
-                os.read(self._r, 4096)
+    device: str
+    commands: queue.SimpleQueue[_Command] = field(default_factory=queue.SimpleQueue)
+    """Commands for this session's I/O loop (those submitted while connecting wait here)."""
+    stop: threading.Event = field(default_factory=threading.Event)
+    settled: threading.Event = field(default_factory=threading.Event)
+    """Set once the handshake succeeded or failed."""
+    live: bool = False
+    """The handshake succeeded and the I/O loop runs (False again when it ends)."""
+    error: str | None = None
+    """Why the connection failed."""
+    waker: PortWaker | None = None
+    thread: threading.Thread | None = None
+    firmware: p.HelloReply | None = None
+    telemetry: p.Telemetry | None = None
+    telemetry_at: float = 0.0
 
-    def close(self) -> None:
-        for fd in (self._r, self._w):
-            if fd >= 0:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        self._r = self._w = -1
+    def cancel(self) -> None:
+        self.stop.set()
+        waker = self.waker
+        if waker is not None:
+            waker.notify()
+
+    @property
+    def alive(self) -> bool:
+        return self.thread is not None and self.thread.is_alive()
 
 
 class SerialBackend(Backend):
@@ -193,7 +190,8 @@ class SerialBackend(Backend):
         dt: control period [s].
         link_timeout: no telemetry for this long [s] -> link lost (raised to at least 4
             telemetry periods).
-        handshake_timeout: time [s] to wait for the firmware's answer and first telemetry.
+        handshake_timeout: time [s] to wait for the firmware's answer and first telemetry (the
+            constructor waits this long at most; :meth:`reconnect` does not wait).
         ack_timeout: time [s] :meth:`arm` waits for the firmware's acknowledgement.
         write_timeout: pyserial write timeout [s]; small and positive (0 would spin on a full
             output buffer, None would block forever).
@@ -290,11 +288,11 @@ class SerialBackend(Backend):
         self._clock = time.monotonic
         self._t0 = self._clock()
         self._closed = False
-        self._port: serial.SerialBase | None = None
-        self._waker: _Waker | None = None
-        self._thread: threading.Thread | None = None
-        self._stop_io = threading.Event()
-        self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
+        self._session: _Session | None = None
+        # Held while the link state (_session, _link_ok, _link_message, _armed) changes as one,
+        # so that a session being replaced cannot publish anything after its successor started.
+        self._state_lock = threading.Lock()
+        self._tx_seq = 0
         self._slot_lock = threading.Lock()
         self._slot: tuple[int, ...] | None = None
         self.sent_targets: deque[tuple[int, tuple[int, ...]]] = deque(
@@ -326,7 +324,18 @@ class SerialBackend(Backend):
         self._rtt_ms: deque[float] = deque(maxlen=RTT_WINDOW)
         self._stats_cache: tuple[float, dict[str, float]] | None = None
         self._measured: tuple[p.Telemetry | None, bool, _Measured] | None = None
-        self._connect()
+        # The caller (not the control loop yet) waits for the first connection: a port that
+        # cannot be opened or firmware that does not answer is an error here, not a status.
+        session = self._start_session(self.device)
+        session.settled.wait(self.handshake_timeout + SESSION_JOIN_TIMEOUT)
+        if not session.live:
+            session.cancel()
+            if session.thread is not None:
+                session.thread.join(SESSION_JOIN_TIMEOUT)
+            self._closed = True
+            raise BackendError(
+                session.error or f"no answer from {self.device} within {self.handshake_timeout:g} s"
+            )
         # An e-stop at interpreter exit too (the I/O thread is a daemon and would just vanish);
         # a weak reference, so the hook does not keep a dropped backend alive.
         ref = weakref.ref(self)
@@ -398,8 +407,10 @@ class SerialBackend(Backend):
                 if self._slot is not None:
                     self._count("targets_overwritten")
                 self._slot = raw
-            if self._waker is not None:
-                self._waker.notify()
+            session = self._session
+            waker = session.waker if session is not None else None
+            if waker is not None:
+                waker.notify()
         else:
             self._q_cmd = cal.clamp(self._measured_q())[0]
         self._last_step_time = now
@@ -409,10 +420,14 @@ class SerialBackend(Backend):
         """Start executing targets, from the measured pose. Waits for the firmware's ACK.
 
         Raises:
-            BackendError: link down, e-stop latched, firmware fault, or the firmware refused or
-                did not answer (it is then told to disarm).
+            BackendError: not connected (connecting, connection failed, port lost), link down,
+                e-stop latched, firmware fault, or the firmware refused or did not answer (it is
+                then told to disarm).
         """
         self._check_open()
+        session = self._session
+        if session is None or not session.live:
+            raise BackendError(f"cannot arm: not connected: {self._link_message}")
         if not self._link_ok:
             raise BackendError(f"cannot arm: {self._link_message}")
         if self._estop_latched:
@@ -443,17 +458,19 @@ class SerialBackend(Backend):
         """Stop streaming; the firmware parks slowly at the rest pose, then removes torque."""
         self._armed = False
         self._clear_slot()
-        if self._port is not None and not self._closed:
+        if not self._closed:
             self._submit(p.Disarm())
-            self._link_message = "disarmed" if self._link_ok else self._link_message
+            if self._link_ok:
+                self._link_message = "disarmed"
 
     def estop(self) -> None:
         """Emergency stop: torque off now, latched until :meth:`clear_estop`. Never raises; the
-        ESTOP frame is repeated until the firmware confirms it."""
+        ESTOP frame is repeated until the firmware confirms it, and sent again after every
+        handshake while latched (a link that is down or still connecting gets it then)."""
         self._armed = False
         self._estop_latched = True
         self._clear_slot()
-        if self._port is not None and not self._closed:
+        if not self._closed:
             self._submit(p.Estop(), max_tries=1_000_000)
 
     def clear_estop(self) -> None:
@@ -477,24 +494,20 @@ class SerialBackend(Backend):
         self._submit(p.ClearEstop(), on_ack=on_ack, cancel=(p.Estop.TYPE,))
 
     def reconnect(self, device: str | None = None) -> None:
-        """Close the port, open it (or ``device``) again and redo the handshake. The robot is
-        disarmed afterwards; an e-stop latched here stays latched (it is sent again to the
-        firmware, which may never have received it) until :meth:`clear_estop`.
+        """Close the port and connect again (to ``device`` if given), without waiting: the
+        session's own thread opens the port and does the handshake. Meanwhile :attr:`status`
+        reports ``link_ok`` False and "connecting to ...", afterwards "connected" or why not;
+        nothing is sent to the joints. The robot is disarmed afterwards and never re-armed by
+        itself; an e-stop latched here stays latched and is sent to the firmware (which may never
+        have received it) once the handshake is done, until :meth:`clear_estop`.
 
         Raises:
-            BackendError: as the constructor.
+            BackendError: the backend is closed.
         """
         self._check_open()
-        self._shutdown_io()
-        self._armed = False
-        estop_wanted = self._estop_latched
-        self._estop_latched = False
         if device is not None:
             self.device = str(device)
-        self._connect()
-        if estop_wanted:
-            self.estop()
-            self._link_message = "e-stop latched"
+        self._start_session(self.device)
 
     def set_calibration(self, calibration: Calibration) -> None:
         """Use another calibration (e.g. after adjusting an offset); sends the new limits and
@@ -593,17 +606,24 @@ class SerialBackend(Backend):
         """Send an e-stop (if the link allows), stop the I/O thread, close the port. Idempotent."""
         if self._closed:
             return
-        if self._thread is not None and self._thread.is_alive():
+        session = self._session
+        if session is not None and session.live:
             cmd = self._submit(p.Estop(), max_tries=3)
             cmd.done.wait(0.15)
-        elif self._port is not None:
-            with contextlib.suppress(serial.SerialException, OSError, ValueError):
-                self._port.write(p.encode_frame(p.Estop(), self._tx_seq))
-        self._closed = True
-        self._armed = False
-        self._shutdown_io()
-        self._link_ok = False
-        self._link_message = "closed"
+        with self._state_lock:
+            self._closed = True
+            self._armed = False
+            self._link_ok = False
+            self._link_message = "closed"
+        self._clear_slot()
+        if session is not None:
+            session.cancel()
+            thread = session.thread
+            if thread is not None and thread is not threading.current_thread():
+                thread.join(SESSION_JOIN_TIMEOUT)
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)
+            self._saved_switch_interval = None
         hook = getattr(self, "_atexit_hook", None)
         if hook is not None:
             atexit.unregister(hook)
@@ -684,187 +704,249 @@ class SerialBackend(Backend):
         cancel: tuple[int, ...] = (),
     ) -> _Command:
         cmd = _Command(message, max_tries=max_tries, on_ack=on_ack, cancels=cancel)
-        if self._thread is None or not self._thread.is_alive():
+        session = self._session
+        if session is None or not session.alive:
             cmd.finish(None, self._link_message)
             return cmd
-        self._commands.put(cmd)
-        if self._waker is not None:
-            self._waker.notify()
+        session.commands.put(cmd)  # while connecting: sent once the handshake is done
+        waker = session.waker
+        if waker is not None:
+            waker.notify()
         return cmd
 
     def _count(self, key: str, n: float = 1.0) -> None:
         self._counts[key] = self._counts.get(key, 0.0) + n
 
-    # -- connection --------------------------------------------------------------------------
+    # -- connection: one session per connection, in its own thread -----------------------------
 
-    def _open_port(self) -> serial.SerialBase:
-        try:
-            return serial.serial_for_url(
-                self.device,
-                baudrate=self.baud,
-                timeout=0,
-                write_timeout=self.write_timeout,
-            )
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise BackendError(f"cannot open serial port {self.device}: {exc}") from None
-
-    def _connect(self) -> None:
-        self._telemetry = None  # the pose is whatever the new session measures
-        port = self._open_port()
-        try:
-            with contextlib.suppress(serial.SerialException, OSError, NotImplementedError):
-                port.reset_input_buffer()
-            decoder = p.FrameDecoder()
-            self._tx_seq = 0
-            self._handshake(port, decoder)
-        except BaseException:
-            with contextlib.suppress(Exception):
-                port.close()
-            raise
-        if self._switch_interval is not None and self._saved_switch_interval is None:
-            current = sys.getswitchinterval()
-            if current > self._switch_interval:
-                self._saved_switch_interval = current
-                sys.setswitchinterval(self._switch_interval)
-        self._port = port
-        self._decoder = decoder
-        self._io = _IoState(self._clock())
-        self._waker = _Waker(port)
-        self._link_ok = True
-        self._link_message = "disarmed" if not self._estop_latched else "e-stop latched"
-        self._stop_io.clear()
-        self._thread = threading.Thread(
-            target=self._io_main,
-            args=(port, decoder, self._waker),
+    def _start_session(self, device: str) -> _Session:
+        """Cancel the current session (if any) and start connecting to ``device`` in a new
+        session's thread. Returns at once."""
+        session = _Session(device)
+        with self._state_lock:
+            previous, self._session = self._session, session
+            self._armed = False
+            self._link_ok = False
+            self._link_message = f"connecting to {device}…"
+            self._telemetry = None  # the pose is whatever the new session measures
+        self._clear_slot()
+        if previous is not None:
+            previous.cancel()  # its thread wakes now; the new one waits for it to let go
+        session.thread = threading.Thread(
+            target=self._session_main,
+            args=(session, previous),
             name="gaitlab-serial-io",
             daemon=True,
         )
-        self._thread.start()
+        session.thread.start()
+        return session
 
-    def _handshake(self, port: serial.SerialBase, decoder: p.FrameDecoder) -> None:
-        """HELLO, check the answer, configure, wait for telemetry: before the I/O thread runs."""
+    def _session_main(self, session: _Session, previous: _Session | None) -> None:
+        """The session's thread: open, handshake, I/O loop; close the port whatever happens."""
+        port: serial.SerialBase | None = None
+        try:
+            if previous is not None and previous.thread is not None:
+                previous.thread.join(SESSION_JOIN_TIMEOUT)  # one owner of the port at a time
+            try:
+                port = open_port(session.device, self.baud, self.write_timeout)
+                session.waker = PortWaker(port)
+                with contextlib.suppress(serial.SerialException, OSError, NotImplementedError):
+                    port.reset_input_buffer()
+                decoder = p.FrameDecoder()
+                self._tx_seq = 0
+                self._handshake(port, decoder, session)
+            except BackendError as exc:
+                self._fail(session, str(exc))
+                return
+            if self._go_live(session, decoder):
+                self._io_main(port, decoder, session)
+        except Exception as exc:  # never die silently
+            self._fail(session, f"connection failed: {type(exc).__name__}: {exc}")
+        finally:
+            session.live = False
+            with self._state_lock:
+                if self._session is session and self._link_ok:  # no "link ok" without a port
+                    self._link_ok = False
+                    self._armed = False
+                    self._link_message = "link closed; reconnect()"
+            if port is not None:
+                with contextlib.suppress(Exception):
+                    port.close()
+            if session.waker is not None:
+                session.waker.close()
+            while True:
+                try:
+                    session.commands.get_nowait().finish(None, "link closed")
+                except queue.Empty:
+                    break
+            session.settled.set()
+
+    def _fail(self, session: _Session, reason: str) -> None:
+        """The connection failed: the status says why (if this is still the current session)."""
+        session.error = reason
+        with self._state_lock:
+            if self._session is session and not self._closed:
+                self._link_ok = False
+                self._armed = False
+                self._link_message = reason
+        session.settled.set()
+
+    def _go_live(self, session: _Session, decoder: p.FrameDecoder) -> bool:
+        """The handshake is done: publish the session's link (unless it was superseded)."""
+        reply = session.firmware
+        assert reply is not None
+        with self._state_lock:
+            if self._session is not session or session.stop.is_set() or self._closed:
+                return False
+            if self._switch_interval is not None and self._saved_switch_interval is None:
+                current = sys.getswitchinterval()
+                if current > self._switch_interval:
+                    self._saved_switch_interval = current
+                    sys.setswitchinterval(self._switch_interval)
+            self._firmware = reply
+            self._telemetry, self._telemetry_at = session.telemetry, session.telemetry_at
+            self._decoder = decoder
+            self._io = _IoState(self._clock())
+            if reply.state == State.ESTOP:
+                self._estop_latched = True
+            estop = self._estop_latched
+            self._armed = False
+            self._link_ok = True
+            self._link_message = (
+                "e-stop latched" if estop else f"connected to {session.device}; disarmed"
+            )
+            session.live = True
+        session.settled.set()
+        if estop:
+            # Pressed while the link was down or connecting: the firmware may never have got it.
+            self._submit(p.Estop(), max_tries=1_000_000)
+        return True
+
+    def _handshake(
+        self, port: serial.SerialBase, decoder: p.FrameDecoder, session: _Session
+    ) -> None:
+        """HELLO, check the answer, configure, wait for telemetry: in the session's thread,
+        before its I/O loop runs. The results stay in ``session`` until :meth:`_go_live`.
+
+        Raises:
+            BackendError: no or a wrong answer, a refused configuration, a port error, or the
+                session was cancelled.
+        """
+        device = session.device
         deadline = self._clock() + self.handshake_timeout
         reply: p.HelloReply | None = None
         next_hello = 0.0
+        hellos = 0
         while reply is None:
             now = self._clock()
             if now >= deadline:
                 raise BackendError(
-                    f"no answer from a gaitlab firmware on {self.device} within "
-                    f"{self.handshake_timeout:g} s (wrong port or baud rate?)"
+                    f"no answer from a gaitlab firmware on {device}: no reply to HELLO after "
+                    f"{hellos} tries in {self.handshake_timeout:g} s (wrong port or baud rate?)"
                 )
             if now >= next_hello:
-                self._write_sync(port, p.Hello())
+                self._write_sync(port, p.Hello(), session)
+                hellos += 1
                 next_hello = now + HELLO_RETRY_INTERVAL
-            for frame in self._read_sync(port, decoder, min(deadline, next_hello)):
+            for frame in self._read_sync(port, decoder, min(deadline, next_hello), session):
                 if isinstance(frame.message, p.HelloReply):
                     reply = frame.message
                     break
         if reply.version != p.PROTOCOL_VERSION:
             raise BackendError(
-                f"the firmware on {self.device} speaks protocol version {reply.version}, gaitlab "
+                f"the firmware on {device} speaks protocol version {reply.version}, gaitlab "
                 f"speaks version {p.PROTOCOL_VERSION}: update the firmware or gaitlab"
             )
         if reply.joint_count != p.NUM_JOINTS:
             raise BackendError(
-                f"the firmware on {self.device} drives {reply.joint_count} joints, robot "
+                f"the firmware on {device} drives {reply.joint_count} joints, robot "
                 f"{self.model.name} has {p.NUM_JOINTS}: wrong firmware for this robot"
             )
-        self._firmware = reply
-        if reply.state == State.ESTOP:
-            self._estop_latched = True
+        session.firmware = reply
         for msg in (self._configure_msg, *_calibration_messages(self.calibration)):
-            code = self._request_sync(port, decoder, msg, deadline)
+            code = self._request_sync(port, decoder, msg, deadline, session)
             if code != ErrorCode.OK:
                 raise BackendError(
-                    f"the firmware on {self.device} refused {msg.NAME}: {_code_name(code)}"
+                    f"the firmware on {device} refused {msg.NAME}: {_code_name(code)}"
                 )
-        while self._telemetry is None:
+        while session.telemetry is None:
             if self._clock() >= deadline:
-                raise BackendError(f"the firmware on {self.device} answered but sends no telemetry")
-            self._read_sync(port, decoder, min(deadline, self._clock() + 0.01))
+                raise BackendError(f"the firmware on {device} answered but sends no telemetry")
+            self._read_sync(port, decoder, min(deadline, self._clock() + 0.01), session)
 
-    def _write_sync(self, port: serial.SerialBase, msg: p.Message) -> int:
+    def _write_sync(self, port: serial.SerialBase, msg: p.Message, session: _Session) -> int:
         seq = self._tx_seq
         self._tx_seq = (seq + 1) & 0xFFFF
+        fd = session.waker.fd if session.waker is not None else None
         try:
-            port.write(p.encode_frame(msg, seq))
+            written = write_all(
+                port, p.encode_frame(msg, seq), self.write_timeout, fd=fd, clock=self._clock
+            )
         except (serial.SerialException, OSError) as exc:
-            raise BackendError(f"cannot write to {self.device}: {exc}") from None
+            raise BackendError(f"cannot write to {session.device}: {exc}") from None
+        if not written:
+            raise BackendError(f"cannot write to {session.device}: write timed out")
         return seq
 
     def _read_sync(
-        self, port: serial.SerialBase, decoder: p.FrameDecoder, until: float
+        self, port: serial.SerialBase, decoder: p.FrameDecoder, until: float, session: _Session
     ) -> list[p.Frame]:
-        """Frames read until ``until`` or the first frames; telemetry is recorded."""
+        """Frames read until ``until`` or the first frames; telemetry is kept in ``session``."""
         out: list[p.Frame] = []
+        waker = session.waker
+        assert waker is not None
         while not out:
+            if session.stop.is_set():
+                raise BackendError(f"connection to {session.device} cancelled")
             try:
                 data = port.read(4096)
             except (serial.SerialException, OSError) as exc:
-                raise BackendError(f"cannot read from {self.device}: {exc}") from None
+                raise BackendError(f"cannot read from {session.device}: {exc}") from None
             if data:
                 out = decoder.feed_frames(data)
                 for frame in out:
                     if isinstance(frame.message, p.Telemetry):
-                        self._telemetry, self._telemetry_at = frame.message, self._clock()
+                        session.telemetry, session.telemetry_at = frame.message, self._clock()
                 continue
             remaining = until - self._clock()
             if remaining <= 0:
                 break
-            time.sleep(min(remaining, 5e-4))
+            waker.wait(remaining)  # bytes, a cancellation, or the time is up
         return out
 
     def _request_sync(
-        self, port: serial.SerialBase, decoder: p.FrameDecoder, msg: p.Message, deadline: float
+        self,
+        port: serial.SerialBase,
+        decoder: p.FrameDecoder,
+        msg: p.Message,
+        deadline: float,
+        session: _Session,
     ) -> ErrorCode | int:
         while True:  # a lossy link may need many tries; the handshake deadline bounds them
-            seq = self._write_sync(port, msg)
+            seq = self._write_sync(port, msg, session)
             until = min(deadline, self._clock() + ACK_RETRY_INTERVAL)
             while self._clock() < until:
-                for frame in self._read_sync(port, decoder, until):
+                for frame in self._read_sync(port, decoder, until, session):
                     m = frame.message
                     if isinstance(m, p.Ack) and m.acked_seq == seq and m.acked_type == msg.TYPE:
                         return m.error
             if self._clock() >= deadline:
                 break
-        raise BackendError(f"the firmware on {self.device} did not acknowledge {msg.NAME}")
-
-    def _shutdown_io(self) -> None:
-        self._stop_io.set()
-        if self._waker is not None:
-            self._waker.notify()
-        thread, self._thread = self._thread, None
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(1.0)
-        port, self._port = self._port, None
-        if port is not None:
-            with contextlib.suppress(Exception):
-                port.close()
-        if self._waker is not None:
-            self._waker.close()
-            self._waker = None
-        while True:
-            try:
-                self._commands.get_nowait().finish(None, "link closed")
-            except queue.Empty:
-                break
-        if self._saved_switch_interval is not None and self._closed:
-            sys.setswitchinterval(self._saved_switch_interval)
-            self._saved_switch_interval = None
+        raise BackendError(f"the firmware on {session.device} did not acknowledge {msg.NAME}")
 
     # -- the I/O thread ----------------------------------------------------------------------
 
-    def _io_main(self, port: serial.SerialBase, decoder: p.FrameDecoder, waker: _Waker) -> None:
+    def _io_main(self, port: serial.SerialBase, decoder: p.FrameDecoder, session: _Session) -> None:
         io = self._io
         pending: dict[int, _Command] = {}
         try:
-            self._io_loop(port, decoder, waker, io, pending)
+            self._io_loop(port, decoder, session, io, pending)
         except (serial.SerialException, OSError) as exc:
-            self._lose_link(f"link lost: port error ({exc})")
+            self._lose_link(session, f"link lost: port error ({exc})")
         except Exception as exc:  # never die silently: report and stop streaming
-            self._lose_link(f"link lost: I/O thread failed ({type(exc).__name__}: {exc})")
+            self._lose_link(session, f"link lost: I/O thread failed ({type(exc).__name__}: {exc})")
         finally:
+            session.live = False
             for cmd in pending.values():
                 cmd.finish(None, self._link_message)
 
@@ -872,13 +954,16 @@ class SerialBackend(Backend):
         self,
         port: serial.SerialBase,
         decoder: p.FrameDecoder,
-        waker: _Waker,
+        session: _Session,
         io: _IoState,
         pending: dict[int, _Command],
     ) -> None:
         clock = self._clock
+        waker = session.waker
+        assert waker is not None
+        send = self._sender(port, session, io)
         next_heartbeat = clock()
-        while not self._stop_io.is_set():
+        while not session.stop.is_set():
             now = clock()
             wake_at = min(next_heartbeat, now + 0.01)
             if pending:
@@ -888,34 +973,37 @@ class SerialBackend(Backend):
             if self._link_ok:
                 wake_at = min(wake_at, self._telemetry_at + self.link_timeout)
             waker.wait(wake_at - now)
-            if self._stop_io.is_set():
+            if session.stop.is_set():
                 return
             data = port.read(4096)
             now = clock()
             if data:
                 io.rx_bytes += len(data)
                 for frame in decoder.feed_frames(data):
-                    self._on_frame(frame, now, pending, io)
+                    self._on_frame(frame, now, pending, io, session)
             # Commands before the target: an e-stop overtakes everything.
             while True:
                 try:
-                    cmd = self._commands.get_nowait()
+                    cmd = session.commands.get_nowait()
                 except queue.Empty:
                     break
+                if cmd.cancelled:  # given up by its caller (arm() timed out): never send it
+                    cmd.finish(None, "cancelled")
+                    continue
                 for other in pending.values():
                     if other.message.TYPE in cmd.cancels:
                         other.cancelled = True
-                self._transmit(port, cmd, now, pending, io)
+                self._transmit(send, cmd, now, pending)
             with self._slot_lock:
                 raw, self._slot = self._slot, None
             if raw is not None and self._armed and self._link_ok:
-                seq = self._send(port, p.Targets(q=raw), io)
+                seq = send(p.Targets(q=raw))
                 io.targets += 1
                 if self.sent_targets.maxlen:
                     self.sent_targets.append((seq, raw))
             if now >= next_heartbeat:
                 stamp = int(clock() * 1e6) & 0xFFFFFFFF
-                self._send(port, p.Heartbeat(host_time_us=stamp), io)
+                send(p.Heartbeat(host_time_us=stamp))
                 next_heartbeat = max(next_heartbeat + self._heartbeat_period, now)
             for seq, cmd in list(pending.items()):
                 if cmd.cancelled:
@@ -928,48 +1016,62 @@ class SerialBackend(Backend):
                         cmd.finish(None, f"no ACK for {cmd.message.NAME} after {cmd.tries} tries")
                     else:
                         self._count("retransmits")
-                        self._transmit(port, cmd, now, pending, io)
+                        self._transmit(send, cmd, now, pending)
             if self._link_ok and now - self._telemetry_at > self.link_timeout:
                 silent = 1000.0 * (now - self._telemetry_at)
-                self._lose_link(f"link lost: no telemetry for {silent:.0f} ms", hard=False)
+                self._lose_link(session, f"link lost: no telemetry for {silent:.0f} ms", hard=False)
             self._update_rates(now, io)
 
-    def _send(self, port: serial.SerialBase, msg: p.Message, io: _IoState) -> int:
-        seq = self._tx_seq
-        self._tx_seq = (seq + 1) & 0xFFFF
-        frame = p.encode_frame(msg, seq)
-        try:
-            port.write(frame)
-        except serial.SerialTimeoutException:
-            self._count("write_timeouts")
-            if self._link_ok:
-                self._lose_link(
-                    "link lost: write timed out (the firmware is not reading)", hard=False
-                )
+    def _sender(
+        self, port: serial.SerialBase, session: _Session, io: _IoState
+    ) -> Callable[[p.Message], int]:
+        """The I/O loop's send function: frame, write, count; returns the sequence number."""
+        fd = port_fd(port)
+        timeout, clock = self.write_timeout, self._clock
+
+        def send(msg: p.Message) -> int:
+            seq = self._tx_seq
+            self._tx_seq = (seq + 1) & 0xFFFF
+            frame = p.encode_frame(msg, seq)
+            if not write_all(port, frame, timeout, fd=fd, clock=clock):
+                # Bytes still unwritten after write_timeout: the OS buffer stays full.
+                self._count("write_timeouts")
+                if self._link_ok:
+                    self._lose_link(
+                        session,
+                        "link lost: write timed out (the firmware is not reading)",
+                        hard=False,
+                    )
+                return seq
+            io.tx_bytes += len(frame)
+            io.frames_tx += 1
             return seq
-        io.tx_bytes += len(frame)
-        io.frames_tx += 1
-        return seq
+
+        return send
 
     def _transmit(
         self,
-        port: serial.SerialBase,
+        send: Callable[[p.Message], int],
         cmd: _Command,
         now: float,
         pending: dict[int, _Command],
-        io: _IoState,
     ) -> None:
-        seq = self._send(port, cmd.message, io)
+        seq = send(cmd.message)
         cmd.tries += 1
         cmd.sent_at = now
         pending[seq] = cmd
 
     def _on_frame(
-        self, frame: p.Frame, now: float, pending: dict[int, _Command], io: _IoState
+        self,
+        frame: p.Frame,
+        now: float,
+        pending: dict[int, _Command],
+        io: _IoState,
+        session: _Session,
     ) -> None:
         msg = frame.message
         if isinstance(msg, p.Telemetry):
-            self._on_telemetry(msg, now, pending)
+            self._on_telemetry(msg, now, pending, session)
             io.telemetry += 1
         elif isinstance(msg, p.HeartbeatReply):
             rtt_us = (int(now * 1e6) - msg.host_time_us) & 0xFFFFFFFF
@@ -983,7 +1085,11 @@ class SerialBackend(Backend):
                     self._count("nacks")
                 cmd.finish(msg.error)
 
-    def _on_telemetry(self, tel: p.Telemetry, now: float, pending: dict[int, _Command]) -> None:
+    def _on_telemetry(
+        self, tel: p.Telemetry, now: float, pending: dict[int, _Command], session: _Session
+    ) -> None:
+        if self._session is not session:
+            return  # replaced by a reconnection: this device no longer speaks for the robot
         self._telemetry, self._telemetry_at = tel, now
         for name in p.fault_names(tel.faults):
             self._fault_counts[name] = self._fault_counts.get(name, 0) + 1
@@ -995,24 +1101,31 @@ class SerialBackend(Backend):
                 if isinstance(cmd.message, p.Estop):
                     cmd.cancelled = True  # confirmed by the telemetry
         if not self._link_ok:
-            self._link_ok = True
-            self._armed = False
-            self._link_message = "link recovered; disarmed (arm again)"
+            with self._state_lock:  # telemetry again on the same open port: the link is back
+                if self._session is not session or self._closed:
+                    return
+                self._link_ok = True
+                self._armed = False
+                self._link_message = "link recovered; disarmed (arm again)"
             if state != State.ESTOP:
-                self._commands.put(_Command(p.Disarm()))
+                session.commands.put(_Command(p.Disarm()))
         elif self._armed and state not in (State.ARMED, State.HOLD):
             self._armed = False
             self._clear_slot()
             why = "no targets for too long" if state == State.LIMP else "on its own"
             self._link_message = f"disarmed: the firmware went {state.name} ({why})"
 
-    def _lose_link(self, message: str, *, hard: bool = True) -> None:
-        if self._link_ok or hard:
-            self._count("link_losses")
-        self._link_ok = False
-        self._armed = False
-        self._clear_slot()
-        self._link_message = message + ("; reconnect()" if hard else "")
+    def _lose_link(self, session: _Session, message: str, *, hard: bool = True) -> None:
+        """Declare the link lost (``hard``: the port is gone, only a reconnection helps)."""
+        with self._state_lock:
+            if self._session is not session or self._closed:
+                return  # a replaced session's trouble is no news about the current link
+            if self._link_ok or hard:
+                self._count("link_losses")
+            self._link_ok = False
+            self._armed = False
+            self._clear_slot()
+            self._link_message = message + ("; reconnect()" if hard else "")
 
     def _update_rates(self, now: float, io: _IoState) -> None:
         """Rates over windows of 1 s."""
