@@ -135,6 +135,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="start the oscillators from random states with this seed (default: on the pattern)",
     )
 
+    soak = sub.add_parser(
+        "soak",
+        help="run the hardware path for minutes (emulator, armed trot, reloading browser)",
+        description="Soak test: the firmware emulator in its own process, the serial backend, "
+        "the control loop and the web app, armed and trotting, with a headless browser that "
+        "reloads the page every --reload-every seconds. Prints JSON: soak_link_losses, "
+        "soak_disarms, rss_growth_mb, thread_growth, control_overrun_pct, serial_rtt_ms_p99.",
+    )
+    soak.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
+    soak.add_argument("--minutes", type=float, default=10.0, help="duration (default 10)")
+    soak.add_argument(
+        "--reload-every", type=float, default=30.0, metavar="S", help="page reload period (30 s)"
+    )
+
     add_serial_commands(sub)
 
     presets = sub.add_parser("presets", help="list the available presets")
@@ -221,6 +235,14 @@ def _cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_soak(args: argparse.Namespace) -> int:
+    from gaitlab.app.soak import run_soak
+
+    figures = run_soak(robot=args.robot, minutes=args.minutes, reload_every=args.reload_every)
+    print(json.dumps(figures))
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from gaitlab.app.serve import run_serve
 
@@ -233,6 +255,7 @@ _COMMANDS = {
     "bench": _cmd_bench,
     "experiment": _cmd_experiment,
     "presets": _cmd_presets,
+    "soak": _cmd_soak,
     **SERIAL_COMMANDS,
 }
 
