@@ -268,9 +268,10 @@ def test_a_malformed_widget_value_changes_nothing(app, value):
                 viser_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
             )
         )
-        while not app.last_error and time.monotonic() < deadline:
+        # viser casts "nan" to a float, which gaitlab refuses and puts back: wait for that
+        # while the browser is still there to be told.
+        while not (app.last_error and handle.value == shown) and time.monotonic() < deadline:
             time.sleep(0.02)
     assert app.last_error, "nothing told the browser its value was refused"
     assert app.params == before
-    if value != "nan":  # viser casts "nan" to a float, which gaitlab's range check refuses
-        assert handle.value == shown
+    assert handle.value == shown

@@ -160,7 +160,7 @@ def test_straight_walk_has_no_rotation_and_batch_broadcasts():
     assert feet.shape == (3, 4, 3)
     for k in range(3):
         single = FootTrajectory.from_params(
-            stride_length=traj.stride_vectors[k, 0, :2].dot(traj.stride_vectors[k, 0, :2]) ** 0.5,
+            stride_length=[0.02, 0.06, 0.1][k],
             stride_height=0.04,
             direction=[0.0, 0.3, -1.0][k],
             turn_radius=0.5,
