@@ -27,7 +27,6 @@ from gaitlab.backends.calibration import (
     load_calibration,
     save_calibration,
 )
-from gaitlab.backends.emulator import FirmwareEmulator
 from gaitlab.backends.protocol import Fault, State
 from gaitlab.backends.serial_backend import SerialBackend, auto_telemetry_rate, list_ports
 from gaitlab.core.params import GaitParams
@@ -40,37 +39,6 @@ RATE = 300.0
 @pytest.fixture(scope="module")
 def model():
     return load_robot("a1")
-
-
-@pytest.fixture
-def make_emulator(model):
-    made = []
-
-    def make(**kwargs):
-        emulator = FirmwareEmulator(model, **kwargs).start()
-        made.append(emulator)
-        return emulator
-
-    yield make
-    for emulator in made:
-        emulator.stop()
-
-
-@pytest.fixture
-def make_backend(model):
-    made = []
-
-    def make(device, **kwargs):
-        kwargs.setdefault("keep_sent_targets", 100_000)
-        # Tests not about link loss must not lose the link when the machine is busy.
-        kwargs.setdefault("link_timeout", 0.3)
-        backend = SerialBackend(model, device, **kwargs)
-        made.append(backend)
-        return backend
-
-    yield make
-    for backend in made:
-        backend.close()
 
 
 def wait_until(predicate, timeout=2.0):

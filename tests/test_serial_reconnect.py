@@ -19,7 +19,6 @@ import serial
 from gaitlab.app.runner import RunMode, Runner
 from gaitlab.backends import protocol as p
 from gaitlab.backends.base import BackendError
-from gaitlab.backends.emulator import FirmwareEmulator
 from gaitlab.backends.protocol import State
 from gaitlab.backends.serial_backend import SerialBackend
 from gaitlab.backends.serial_port import open_port, port_fd, write_all
@@ -37,36 +36,6 @@ FOREVER = 600.0
 @pytest.fixture(scope="module")
 def model():
     return load_robot("a1")
-
-
-@pytest.fixture
-def make_emulator(model):
-    made = []
-
-    def make(**kwargs):
-        emulator = FirmwareEmulator(model, **kwargs).start()
-        made.append(emulator)
-        return emulator
-
-    yield make
-    for emulator in made:
-        emulator.stop()
-
-
-@pytest.fixture
-def make_backend(model):
-    made = []
-
-    def make(device, **kwargs):
-        # Tests not about link loss must not lose the link when the machine is busy.
-        kwargs.setdefault("link_timeout", 0.3)
-        backend = SerialBackend(model, device, **kwargs)
-        made.append(backend)
-        return backend
-
-    yield make
-    for backend in made:
-        backend.close()
 
 
 def wait_until(predicate, timeout=5.0):

@@ -14,9 +14,7 @@ armed and trots throughout. Printed figures (JSON):
 
 from __future__ import annotations
 
-import signal
-import subprocess
-import sys
+import os
 import threading
 import time
 from typing import Any
@@ -30,20 +28,10 @@ __all__ = ["run_soak"]
 WARMUP_S = 10.0
 """Stand-up, arming, the first page load: not counted in the growth figures."""
 
-_EMULATOR_CODE = """
-import argparse, sys
-from gaitlab.backends.emulator import main_emulate
-args = argparse.Namespace(robot=sys.argv[1], baud=None, telemetry_rate=100.0, drop=0.0,
-                          corrupt=0.0, physics=False, seed=None)
-sys.exit(main_emulate(args))
-"""
-
 
 def _rss_mb() -> float:
     with open("/proc/self/statm") as fh:
         pages = int(fh.read().split()[1])
-    import os
-
     return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
@@ -61,12 +49,13 @@ def run_soak(
     """Run the soak; return its figures.
 
     Raises:
-        GaitlabError: the emulator, the link or the browser could not be started.
+        GaitlabError: the emulator, the link or the browser could not be started (a
+            BackendError is one).
     """
     from gaitlab.app.runner import Runner
     from gaitlab.app.web import GaitlabApp
-    from gaitlab.app.web.browser import headless_page
     from gaitlab.backends.serial_backend import SerialBackend
+    from gaitlab.backends.serial_bench import emulator_process
     from gaitlab.robot.catalog import load_robot
     from gaitlab.robot.generator import GaitGenerator
     from gaitlab.robot.presets import PresetLibrary
@@ -75,34 +64,27 @@ def run_soak(
         raise GaitlabError("--minutes and --reload-every must be positive")
     model = load_robot(robot)
     params = PresetLibrary().resolve(preset).params
-    emulator = subprocess.Popen(
-        [sys.executable, "-c", _EMULATOR_CODE, robot],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
-    try:
-        device = emulator.stdout.readline().strip() if emulator.stdout else ""
-        if not device:
-            raise GaitlabError("soak: the emulator did not start")
+    with emulator_process(robot) as device:
         backend = SerialBackend(model, device)
-        app = GaitlabApp(Runner(GaitGenerator(model, params), backend), port=0)
         try:
-            return _soak(app, headless_page, minutes=minutes, reload_every=reload_every)
+            app = GaitlabApp(Runner(GaitGenerator(model, params), backend), port=0)
+        except BaseException:
+            backend.close()
+            raise
+        try:
+            return _soak(app, minutes=minutes, reload_every=reload_every)
         finally:
-            app.close()
-    finally:
-        emulator.send_signal(signal.SIGINT)
-        try:
-            emulator.wait(5.0)
-        except subprocess.TimeoutExpired:
-            emulator.kill()
-            emulator.wait(1.0)
+            app.close()  # closes the backend too (e-stop first)
 
 
-def _soak(app: Any, headless_page: Any, *, minutes: float, reload_every: float) -> dict:
+def _soak(app: Any, *, minutes: float, reload_every: float) -> dict[str, float | int]:
+    from gaitlab.app.web.browser import headless_page
+
     runner = app.runner
-    status = lambda: runner.backend.status  # noqa: E731
+
+    def status() -> Any:
+        return runner.backend.status
+
     _wait(lambda: status().link_ok, 10.0, "the serial link")
     runner.arm()
     _wait(lambda: status().armed, 10.0, "arming")

@@ -9,11 +9,13 @@ measured pose while armed. Benchmarks print numbers; no test asserts on them.
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -21,7 +23,7 @@ from gaitlab.backends.base import BackendError
 from gaitlab.backends.serial_backend import SerialBackend
 from gaitlab.robot.catalog import load_robot
 
-__all__ = ["bench_serial"]
+__all__ = ["bench_serial", "emulator_process"]
 
 ONE_MBAUD_BYTES_PER_S = 1_000_000 / 10
 """Capacity of a 1 Mbaud 8N1 link, each direction [bytes/s]."""
@@ -36,7 +38,16 @@ sys.exit(main_emulate(args))
 """
 
 
-def _run(robot: str, seconds: float, *, baud: float | None) -> dict[str, float]:
+@contextlib.contextmanager
+def emulator_process(robot: str, *, baud: float | None = None) -> Iterator[str]:
+    """Run the firmware emulator for ``robot`` in its own process; yield its pty path.
+
+    ``baud``: impose that link's wire time (None: as fast as the pty goes). The process gets
+    SIGINT on exit (and SIGKILL if it does not end within 5 s).
+
+    Raises:
+        BackendError: the emulator did not start.
+    """
     proc = subprocess.Popen(
         [sys.executable, "-c", _EMULATOR_CODE, robot, str(baud or 0)],
         stdout=subprocess.PIPE,
@@ -47,6 +58,18 @@ def _run(robot: str, seconds: float, *, baud: float | None) -> dict[str, float]:
         device = proc.stdout.readline().strip() if proc.stdout else ""
         if not device:
             raise BackendError("the emulator process did not start")
+        yield device
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(1.0)
+
+
+def _run(robot: str, seconds: float, *, baud: float | None) -> dict[str, float]:
+    with emulator_process(robot, baud=baud) as device:
         model = load_robot(robot)
         rate = 300.0
         with SerialBackend(model, device, keep_sent_targets=int(rate * seconds * 2)) as backend:
@@ -100,13 +123,6 @@ def _run(robot: str, seconds: float, *, baud: float | None) -> dict[str, float]:
                 "serial_seconds": round(elapsed, 3),
                 "serial_median_step_jitter_ms": round(1000 * statistics.median(late), 3),
             }
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(1.0)
     return result
 
 
