@@ -1,0 +1,53 @@
+"""Gait quality measured from the runner's snapshots, on real backends."""
+
+from __future__ import annotations
+
+import pytest
+
+from gaitlab.app.quality import QualityRecorder
+from gaitlab.app.runner import Runner
+from gaitlab.backends.kinematic import KinematicBackend
+from gaitlab.robot.catalog import load_robot
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.presets import PresetLibrary
+
+
+def record(backend, model, params, seconds):
+    runner = Runner(GaitGenerator(model, params), backend)
+    recorder = QualityRecorder(1.0 / backend.dt, has_contacts=backend.has_physics)
+    for _ in range(int(seconds / backend.dt)):
+        recorder.add(runner.step())
+    return recorder
+
+
+def test_the_kinematic_backend_has_no_wobble_and_no_contacts():
+    model = load_robot("a1")
+    recorder = record(KinematicBackend(model), model, PresetLibrary().load("trot").params, 4.0)
+    m = recorder.measure()
+    assert recorder.seconds == pytest.approx(2.0)
+    assert m.roll_rms == m.pitch_rms == 0.0 and m.duty_factor is None
+    assert m.phase_error < 0.05  # the CPG holds the trot pattern
+
+
+def test_an_a1_trot_in_pybullet_walks_at_its_no_slip_speed():
+    from gaitlab.backends.pybullet_backend import PyBulletBackend
+
+    model = load_robot("a1")
+    params = PresetLibrary().load("trot").params
+    with PyBulletBackend(model) as backend:
+        m = record(backend, model, params, 5.0).measure()
+    assert not m.fell
+    assert m.speed_ratio == pytest.approx(1.0, abs=0.1)  # measured 1.006
+    assert abs(m.speed[1]) < 0.02 and m.roll_rms < 0.02 and m.pitch_rms < 0.02
+
+
+def test_a_reset_or_a_pause_starts_the_window_afresh():
+    model = load_robot("a1")
+    runner = Runner(GaitGenerator(model), KinematicBackend(model))
+    recorder = QualityRecorder(300.0, has_contacts=False)
+    for _ in range(900):
+        recorder.add(runner.step())
+    assert recorder.seconds > 1.0
+    runner.reset()
+    recorder.add(runner.step())
+    assert recorder.seconds == 0.0 and recorder.measure() is None
