@@ -217,3 +217,24 @@ def test_an_oversize_upload_is_refused_at_its_first_message(app):
     assert "huge.json" in app.last_error and "104857600 bytes" in app.last_error
     assert "t-1" not in app.server.gui._current_file_upload_states  # nothing buffered
     app.last_error = ""
+
+
+@pytest.mark.slow
+def test_a_real_browser_gets_in_with_the_printed_token_url(tmp_path):
+    """The whole token path in Chromium: /?token=... sets the cookie, the websocket carries it."""
+    import os
+
+    from gaitlab.app.web.browser import CHROMIUM, headless_page
+
+    pytest.importorskip("playwright.sync_api")
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("Debian chromium is not installed")
+    app = make_app(tmp_path, host="0.0.0.0", port=0)
+    try:
+        with headless_page(app, timeout=90.0) as page:  # returns once the browser connected
+            assert app.server.get_clients()
+            cookies = {c["name"]: c for c in page.context.cookies()}
+            cookie = cookies[app.access.cookie_name]
+            assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+    finally:
+        app.close()
