@@ -225,3 +225,15 @@ def test_hardware_panel_arms_and_any_browser_can_e_stop(tmp_path):
             app.close()
     finally:
         emulator.stop()
+
+
+def test_the_quality_tab_shows_measured_figures_while_someone_watches(app):
+    import viser_client
+
+    with viser_client.connect(app.port, f"http://127.0.0.1:{app.port}") as ws:
+        ws.send(viser_client.encode(viser_client.CAMERA))
+        assert wait_for(lambda: app.quality.latest is not None, timeout=30.0)
+        m = app.quality.latest
+        content = app.quality._md.content
+    assert m.roll_rms == 0.0 and m.speed == (0.0, 0.0)  # kinematic: the body stays put
+    assert "speed ratio" in content and "not measured" in content  # no contacts, no power

@@ -32,6 +32,7 @@ from gaitlab.app.web import viser_guard
 from gaitlab.app.web.access import AccessPolicy
 from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.lock import ControlLock
+from gaitlab.app.web.quality_panel import QualityPanel
 from gaitlab.app.web.scene import RobotScene
 from gaitlab.core.analysis import measure_gait
 from gaitlab.core.gaits import GAIT_LABELS
@@ -252,6 +253,10 @@ class GaitlabApp:
             )
             self._upload_btn.on_upload(self._on_upload)
             self._preset_md = gui.add_markdown("")
+        with tabs.add_tab("Quality"):
+            self.quality = QualityPanel(
+                gui, render_rate=RENDER_RATE, has_contacts=backend.has_physics
+            )
         with tabs.add_tab("Status"):
             self._status_md = gui.add_markdown("starting…")
             self._phase_plot = _leg_plot(gui, "Oscillator phases [rad]", (-3.3, 3.3), fill=False)
@@ -618,9 +623,11 @@ class GaitlabApp:
         with self.server.atomic():
             self.scene.update(snap)
         self._follow_camera(snap)
+        self.quality.add(snap)
         if self.frames % STATUS_EVERY == 0:
             self._update_status(snap)
             self._update_plots()
+            self.quality.refresh()
 
     def _follow_camera(self, snap: RunnerSnapshot) -> None:
         """Keep every browser's camera looking at the body (its view angle and distance stay
