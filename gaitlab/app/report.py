@@ -117,10 +117,13 @@ def write_report(out: Path, doc: dict[str, Any]) -> Path:
     lines += [
         "",
         "The paper shows the four turns without numbers. The achieved radius is the path length "
-        "divided by the heading change. Eq. 14 gives every leg the same stride length, so the "
-        "outer legs cannot cover the longer outer arc and the robot turns on a different radius "
-        "than commanded; scaling each leg's stride by its distance to the turning centre (not in "
-        "the paper) would close most of the gap.",
+        "divided by the heading change, measured over each segment right after the previous turn "
+        "(the trot's sway adds a little path length; the change of direction leaves a transient). "
+        "gaitlab turns the body as one rigid rotation about the commanded centre: each leg's "
+        "stride is tangent to its own circle about the centre and scaled by its distance to it "
+        "(eq. 14 gives the directions, the lengths are not in the paper; with one stride length "
+        "for every leg the A1 turned on circles 14 % and 25 % too wide at r = 0.5 and 1 m). "
+        "S_L is the stride of the body centre, so the body moves at the straight-line speed.",
         "",
         "![turning](turning.png)",
         "",

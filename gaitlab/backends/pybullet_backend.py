@@ -23,13 +23,28 @@ carries a normal force; :data:`FOOT_CONTACT_MARGIN` explains the one exception.
 
 Nothing is random: the simulation is deterministic (PyBullet DIRECT with deterministic overlapping
 pairs), so equal inputs give bit-identical states in two backends.
+
+PyBullet's own console output (its build banner, ``argv[0]=``, the URDF importer's ``b3Warning``
+and ``b3Error`` lines, written by C code straight to the process's stdout) is captured while
+PyBullet is imported, started and loads the robot: a failed load becomes one
+:class:`~gaitlab.backends.base.BackendError` that quotes PyBullet's reason, a successful one
+keeps the lines in :attr:`PyBulletBackend.load_messages`. Mesh files the URDF names are looked
+for first, the way PyBullet looks for them, so that a missing mesh is reported with its file
+and link instead of PyBullet's "Cannot load URDF file".
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
 import math
+import os
+import re
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -95,10 +110,94 @@ _INERTIAL_POSITION = 3  # index of the local inertial position in a getDynamicsI
 _INERTIAL_ORIENTATION = 4  # index of the local inertial orientation in a getDynamicsInfo() tuple
 
 
+MESH_FORMATS = (".dae", ".stl", ".obj", ".cdf")
+"""Mesh file extensions PyBullet's URDF importer reads (case-insensitive)."""
+
+
+def _flush_c_stdio() -> None:
+    """Flush the C library's stdio buffers (PyBullet prints with printf)."""
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def _console_captured() -> Iterator[list[str]]:
+    """Capture what anything in the process writes to file descriptors 1 and 2 meanwhile.
+
+    Yields a list that holds the captured lines once the block has ended. Without usable
+    descriptors 1 and 2 (no console) nothing is captured.
+    """
+    lines: list[str] = []
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    try:
+        saved = (os.dup(1), os.dup(2))
+    except OSError:
+        yield lines
+        return
+    with tempfile.TemporaryFile() as sink:
+        try:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            yield lines
+        finally:
+            _flush_c_stdio()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            sink.seek(0)
+            lines.extend(sink.read().decode(errors="replace").splitlines())
+
+
+_B3_TAG = re.compile(r"b3(Error|Warning|Printf)(\[[^\]]*\])?:")
+
+
+def _pybullet_errors(lines: list[str]) -> str:
+    """PyBullet's b3Error messages in ``lines``, as one line ("" if none)."""
+    parts = _B3_TAG.split("\n".join(lines))
+    # parts: text, kind, location, text, kind, location, text, ...
+    errors = [parts[i + 2] for i in range(1, len(parts) - 2, 3) if parts[i] == "Error"]
+    return " ".join(" ".join(errors).split())
+
+
+def _mesh_problems(urdf: Path) -> list[str]:
+    """The meshes of ``urdf`` PyBullet would not find or not read, one description each.
+
+    Searched as PyBullet's ``UrdfFindMeshFile`` does: a ``package://`` or ``model://`` prefix
+    is dropped, then the name is tried below the URDF's directory and every directory above it,
+    below the working directory, its parent and grandparent, and as it stands.
+    """
+    try:
+        root = ET.parse(urdf).getroot()
+    except (ET.ParseError, OSError):
+        return []  # PyBullet's own parse will say what is wrong
+    directory = urdf.resolve().parent
+    cwd = Path.cwd()
+    bases = [directory, *directory.parents, cwd, cwd.parent, cwd.parent.parent]
+    problems = []
+    for link in root.iter("link"):
+        for kind in ("visual", "collision"):
+            for mesh in link.findall(f"{kind}/geometry/mesh"):
+                name = mesh.get("filename", "")
+                where = f"link '{link.get('name')}' {kind}"
+                if len(name) <= 4 or not name.lower().endswith(MESH_FORMATS):
+                    problems.append(
+                        f"'{name}' ({where}): PyBullet reads only {', '.join(MESH_FORMATS)} meshes"
+                    )
+                    continue
+                relative = re.sub(r"^(package|model)://", "", name)
+                if not any((base / relative).is_file() for base in bases):
+                    problems.append(f"'{name}' ({where}) not found")
+    return problems
+
+
 def _import_pybullet() -> tuple[Any, Any, Any]:
     """pybullet, pybullet_data and BulletClient, or a BackendError saying how to get them."""
     try:
-        import pybullet
+        with _console_captured():  # the build-time banner
+            import pybullet
         import pybullet_data
         from pybullet_utils.bullet_client import BulletClient
     except ImportError as exc:
@@ -245,14 +344,29 @@ class PyBulletBackend(Backend):
         """(4, 3) torque cap of each joint motor [N m] (URDF limit, or the fallback)."""
         self.effort_limits.setflags(write=False)
 
+        problems = _mesh_problems(model.urdf_path)
+        if problems:
+            more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
+            raise BackendError(
+                f"{model.urdf_path}: PyBullet cannot load the robot's meshes: "
+                + "; ".join(problems[:3])
+                + more
+                + f" (looked below {model.urdf_path.resolve().parent} and the directories "
+                "above it)"
+            )
         pybullet, pybullet_data, bullet_client = _import_pybullet()
         self._pb = pybullet
         mode = pybullet.GUI if gui else pybullet.DIRECT
         where = " with a GUI (one per process, needs a display)" if gui else ""
+        self.load_messages: tuple[str, ...] = ()
+        """What PyBullet printed while it started and loaded the robot (its b3Warning lines
+        about the URDF, for instance), one string per line."""
         try:
-            client = bullet_client(connection_mode=mode)
+            with _console_captured() as printed:
+                client = bullet_client(connection_mode=mode)
         except pybullet.error as exc:
             raise BackendError(f"cannot start PyBullet{where}: {exc}") from exc
+        self.load_messages = tuple(printed)
         if client._client < 0:
             raise BackendError(f"cannot start PyBullet{where}")
         self._client: Any = client
@@ -280,17 +394,23 @@ class PyBulletBackend(Backend):
             self._plane = pb.loadURDF(str(plane_path), physicsClientId=cid)
         except pb.error as exc:
             raise BackendError(f"PyBullet cannot load the ground {plane_path}: {exc}") from exc
+        printed: list[str] = []
         try:
-            self._robot = pb.loadURDF(
-                str(model.urdf_path),
-                basePosition=(0.0, 0.0, 1.0),
-                flags=pb.URDF_USE_INERTIA_FROM_FILE,
-                physicsClientId=cid,
-            )
+            with _console_captured() as printed:
+                self._robot = pb.loadURDF(
+                    str(model.urdf_path),
+                    basePosition=(0.0, 0.0, 1.0),
+                    flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                    physicsClientId=cid,
+                )
         except pb.error as exc:
+            reason = _pybullet_errors(printed)
             raise BackendError(
-                f"PyBullet cannot load the URDF of {model.name} ({model.urdf_path}): {exc}"
+                f"{model.urdf_path}: PyBullet cannot load the URDF of {model.name}: {exc}"
+                + (f" ({reason})" if reason else "")
             ) from exc
+        finally:
+            self.load_messages += tuple(printed)
         robot = self._robot
 
         base_name = pb.getBodyInfo(robot, physicsClientId=cid)[0].decode()

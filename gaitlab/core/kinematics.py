@@ -18,6 +18,14 @@ Inverse kinematics solvers share the small :class:`LegIKSolver` interface: the c
 rotated joint origins) and the damped least squares :class:`NumericLegIK` for any other
 3-revolute chain. :func:`make_leg_ik` picks the right one. Neither clips silently: a target out
 of reach or a solution outside the joint limits is flagged in :class:`IKResult`.
+
+Knee branch. A target a leg can reach has two knee solutions, mirror images about the straight
+leg: the knee behind the hip-foot line (:data:`KNEE_BACKWARD`) or in front of it
+(:data:`KNEE_FORWARD`), measured in the body's sagittal x-z plane (:func:`knee_bend`). Each solver
+picks one branch per leg once, when it is built (:func:`choose_knee_bends`, from the joint limits
+at a standing pose), and keeps it for every solve: a bad seed, a gait or a parameter change
+never flips a knee, and a target the branch cannot reach within the limits is reported as such
+instead of being solved on the other branch.
 """
 
 from __future__ import annotations
@@ -30,11 +38,13 @@ from functools import cached_property
 
 import numpy as np
 
-from gaitlab.core.legs import JOINTS_PER_LEG, LEG_NAMES, NUM_LEGS
+from gaitlab.core.legs import IS_FRONT, JOINTS_PER_LEG, LEG_NAMES, NUM_LEGS
 from gaitlab.errors import KinematicsError
 
 __all__ = [
     "JOINT_LABELS",
+    "KNEE_BACKWARD",
+    "KNEE_FORWARD",
     "REACH_TOLERANCE",
     "LegChains",
     "IKResult",
@@ -42,8 +52,11 @@ __all__ = [
     "ClosedFormLegIK",
     "NumericLegIK",
     "make_leg_ik",
+    "choose_knee_bends",
+    "default_stance",
     "forward_kinematics",
     "joint_positions",
+    "knee_bend",
 ]
 
 JOINT_LABELS: tuple[str, str, str] = ("abduction", "hip", "knee")
@@ -51,6 +64,12 @@ JOINT_LABELS: tuple[str, str, str] = ("abduction", "hip", "knee")
 
 REACH_TOLERANCE = 1e-6
 """A target counts as reachable when the solved foot lies closer than this to it [m]."""
+
+KNEE_BACKWARD = -1
+"""Knee bend: the knee lies behind the line from the hip pitch joint to the foot (A1, Aliengo)."""
+
+KNEE_FORWARD = 1
+"""Knee bend: the knee lies in front of the hip-pitch-to-foot line."""
 
 _LAYOUT_TOL = 1e-9
 _TWO_PI = 2.0 * math.pi
@@ -327,6 +346,134 @@ def joint_positions(chains: LegChains, q: np.ndarray) -> np.ndarray:
     return np.concatenate([origins, foot[..., None, :]], axis=-2)
 
 
+def knee_bend(chains: LegChains, q: np.ndarray) -> np.ndarray:
+    """Which way each knee is bent, measured from the joint positions.
+
+    The sign of ``line_x rel_z - line_z rel_x`` in the body's sagittal (x, z) plane, with ``line``
+    the vector from the hip pitch joint (joint 1) to the foot and ``rel`` the one from the hip
+    pitch joint to the knee (joint 2).
+
+    Args:
+        chains: leg geometry.
+        q: joint angles, shape (..., 4, 3) [rad].
+
+    Returns:
+        Shape (..., 4): :data:`KNEE_BACKWARD` (-1, knee behind the line), :data:`KNEE_FORWARD`
+        (+1) or 0 (straight or folded leg).
+    """
+    points = joint_positions(chains, q)
+    hip, knee, foot = points[..., 1, :], points[..., 2, :], points[..., 3, :]
+    line, rel = foot - hip, knee - hip
+    return np.sign(line[..., 0] * rel[..., 2] - line[..., 2] * rel[..., 0]).astype(int)
+
+
+def knee_straight_angles(chains: LegChains) -> tuple[np.ndarray, np.ndarray]:
+    """The knee angle of the straight leg, and whether the knee changes the leg's length.
+
+    The distance from the hip pitch joint to the foot depends on the knee angle only:
+    ``|t2 + O2 R(a2, q2) f|^2 = |t2|^2 + |f|^2 + 2 g.R(a2, q2) f`` with ``g = O2^T t2``. By
+    Rodrigues ``g.R f = g.f + sin(q2) P + (1 - cos(q2)) Q`` with ``P = g.(a2 x f)`` and
+    ``Q = g.(a2 x (a2 x f))``, so the length is largest (the straight leg) at
+    ``q2* = atan2(P, -Q)`` and smallest (folded) at ``q2* + pi``. The two knee branches are the
+    half-turns on either side: ``wrap(q2 - q2*)`` in (0, pi) or in (-pi, 0).
+
+    Returns:
+        ``(angle, effective)``: shape (4,) [rad] and (4,) bool; False where the knee does not
+        change the hip-to-foot distance (its axis along the thigh or the shank).
+    """
+    t2 = chains.joint_origins[:, 2, :3, 3]
+    o2 = chains.joint_origins[:, 2, :3, :3]
+    g = np.einsum("lji,lj->li", o2, t2)  # O2^T t2
+    a = chains.joint_axes[:, 2]
+    f = chains.foot_offset
+    a_x_f = np.cross(a, f)
+    p = np.einsum("li,li->l", g, a_x_f)
+    q = np.einsum("li,li->l", g, np.cross(a, a_x_f))
+    scale = np.linalg.norm(t2, axis=-1) * np.linalg.norm(f, axis=-1)
+    effective = np.hypot(p, q) > 1e-9 * np.maximum(scale, 1e-300)
+    return np.arctan2(p, -q), effective
+
+
+def default_stance(chains: LegChains, reach_fraction: float = 0.75) -> np.ndarray:
+    """A standing pose to choose the knee branches at, when the caller has none.
+
+    Each foot straight below its hip pitch joint (x of joint 1 and y of the foot with every joint
+    at 0), ``reach_fraction`` of the leg's length (thigh plus shank vectors) below it.
+
+    Returns:
+        Foot positions, shape (4, 3) [m], body frame.
+    """
+    zero = joint_positions(chains, np.zeros((NUM_LEGS, JOINTS_PER_LEG)))
+    reach = np.linalg.norm(chains.joint_origins[:, 2, :3, 3], axis=-1) + np.linalg.norm(
+        chains.foot_offset, axis=-1
+    )
+    feet = np.empty((NUM_LEGS, 3))
+    feet[:, 0] = zero[:, 1, 0]
+    feet[:, 1] = zero[:, 3, 1]
+    feet[:, 2] = zero[:, 1, 2] - reach_fraction * reach
+    return feet
+
+
+def choose_knee_bends(feasible: np.ndarray) -> np.ndarray:
+    """The knee bend of each leg, from which bends can stand within the joint limits.
+
+    Rule: the two legs at each end of the body (a mirrored pair) bend alike; the backward knee
+    wins when both legs can stand with it, else the forward knee when both can; a pair that has
+    no bend in common lets each leg take its own (backward first); a leg that can stand with
+    neither bends backward (and its failures are then reported by every solve).
+
+    Args:
+        feasible: shape (4, 2) bool, per leg ``[backward works, forward works]``.
+
+    Returns:
+        Shape (4,): :data:`KNEE_BACKWARD` or :data:`KNEE_FORWARD` per leg.
+    """
+    feasible = np.asarray(feasible, dtype=bool)
+    if feasible.shape != (NUM_LEGS, 2):
+        raise KinematicsError(f"feasible must have shape (4, 2), got {feasible.shape}")
+    bends = np.full(NUM_LEGS, KNEE_BACKWARD)
+    for front in (True, False):
+        pair = np.flatnonzero(IS_FRONT if front else ~IS_FRONT)
+        common = feasible[pair].all(axis=0)
+        if common[0]:
+            bends[pair] = KNEE_BACKWARD
+        elif common[1]:
+            bends[pair] = KNEE_FORWARD
+        else:
+            for leg in pair:
+                own = feasible[leg, 1] and not feasible[leg, 0]
+                bends[leg] = KNEE_FORWARD if own else KNEE_BACKWARD
+    return bends
+
+
+def _check_stance(stance: np.ndarray | None, chains: LegChains) -> np.ndarray:
+    """Standing poses as (K, 4, 3) [m]: the caller's (4, 3) or (K, 4, 3), or the default."""
+    if stance is None:
+        return default_stance(chains)[None]
+    array = np.asarray(stance, dtype=float)
+    if array.ndim == 2:
+        array = array[None]
+    if array.ndim != 3 or array.shape[1:] != (NUM_LEGS, 3) or len(array) == 0:
+        raise KinematicsError(f"stance must have shape (4, 3) or (K, 4, 3), got {array.shape}")
+    if not np.isfinite(array).all():
+        raise KinematicsError("stance contains NaN or infinite values")
+    return array
+
+
+def _first_feasible(ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per leg, the first standing pose where some bend works, and what works there.
+
+    Args:
+        ok: shape (K, 4, 2) bool, per stance, leg and bend (backward, forward).
+
+    Returns:
+        ``(first, feasible)``: stance index per leg (4,) (0 where none works) and (4, 2).
+    """
+    any_ok = ok.any(axis=-1)  # (K, 4)
+    first = np.where(any_ok.any(axis=0), np.argmax(any_ok, axis=0), 0)
+    return first, ok[first, np.arange(NUM_LEGS)]
+
+
 @dataclass(frozen=True, eq=False)
 class IKResult:
     """Joint angles solving foot targets, with per-leg feasibility flags."""
@@ -416,6 +563,12 @@ class LegIKSolver(abc.ABC):
         """The leg geometry this solver was built for."""
         return self._chains
 
+    @property
+    def knee_bends(self) -> np.ndarray:
+        """Shape (4,): the knee bend of every solution (:data:`KNEE_BACKWARD` or
+        :data:`KNEE_FORWARD`), chosen once per leg when the solver was built."""
+        return self._knee_bends
+
     @abc.abstractmethod
     def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
         """Joint angles putting each foot on its target.
@@ -423,7 +576,8 @@ class LegIKSolver(abc.ABC):
         Args:
             targets: foot positions, shape (..., 4, 3) [m], body frame.
             q_seed: optional joint angles (..., 4, 3) [rad] to start from (numeric solvers
-                use it as a warm start, the closed form ignores it).
+                use it as a warm start, its knees brought onto the solver's branch; the closed
+                form ignores it).
 
         Returns:
             The solution with reachability and joint-limit flags; never NaN.
@@ -442,32 +596,6 @@ def _check_targets(targets: object) -> np.ndarray:
     if not np.isfinite(array).all():
         raise KinematicsError("foot targets contain NaN or infinite values")
     return array
-
-
-def _forward_knee_possible(lower: np.ndarray, upper: np.ndarray, start: np.ndarray) -> bool:
-    """Whether any leg's knee limits admit a forward-knee angle.
-
-    Forward knees have ``q2`` in the open interval ``(start, start + pi)`` modulo 2 pi. A leg
-    whose knee limits miss it never gets a valid forward knee, so the backward knee is always
-    the answer and the forward candidate need not be computed. Continuous knees accept both
-    branches, and then the backward knee wins too.
-
-    Args:
-        lower, upper: knee limits, shape (4,) [rad].
-        start: lower end of each leg's forward-knee interval, shape (4,) [rad].
-    """
-    for lo, hi, begin in zip(lower, upper, start, strict=True):
-        finite = math.isfinite(lo), math.isfinite(hi)
-        if not any(finite):
-            continue
-        if not all(finite):
-            return True
-        shift = math.floor((lo - begin - math.pi) / _TWO_PI)
-        for k in range(shift, shift + 3):
-            begin_k = begin + k * _TWO_PI
-            if begin_k < hi and begin_k + math.pi > lo:
-                return True
-    return False
 
 
 class ClosedFormLegIK(LegIKSolver):
@@ -489,13 +617,13 @@ class ClosedFormLegIK(LegIKSolver):
     + 2 |a| |b| cos(alpha)``.
 
     Branch rule. ``sigma = -1`` puts the knee behind the hip-foot line (the knee points
-    backward) for every leg; ``v_z < 0`` puts the foot below the abduction axis. The candidates
-    are tried in the order (foot below, knee backward), (below, forward), (above, backward),
-    (above, forward); each leg takes the first one within all its joint limits, or the first
-    candidate when none is. So the limits choose the branch when they can, and otherwise
-    (continuous joints, or no valid branch) the knee points backward with the foot below. The
-    later candidates are only computed when a leg needs them (and a forward knee only when
-    the knee limits allow one), so the usual case costs one evaluation.
+    backward), ``sigma = +1`` in front; ``v_z < 0`` puts the foot below the abduction axis. The
+    knee branch sigma of each leg is chosen once, when the solver is built: at the standing pose
+    ``stance`` (:func:`choose_knee_bends`: mirrored legs alike, backward unless only the forward
+    knee stands within the limits). Every solve then keeps it: each leg takes the foot-below
+    candidate, or the foot-above one when only that is within the joint limits, or the
+    foot-below one flagged. The foot-above candidate is only computed for robots with a leg
+    out of its limits, so the usual case costs one evaluation.
 
     Out of reach, ``cos(alpha)`` is limited to [-1, 1] and ``v_z`` to 0 inside the abduction
     cylinder ``r_y^2 + r_z^2 < d^2``: the leg stretches (or folds) toward the target in the leg
@@ -507,7 +635,13 @@ class ClosedFormLegIK(LegIKSolver):
     arrays, in blocks of ``_CHUNK_ROBOTS`` robots for large batches.
     """
 
-    def __init__(self, chains: LegChains) -> None:
+    def __init__(self, chains: LegChains, *, stance: np.ndarray | None = None) -> None:
+        """Args:
+        chains: leg geometry (the standard layout).
+        stance: standing foot positions (4, 3) or several candidates (K, 4, 3) [m], body frame,
+            at which the knee branch of each leg is chosen (each leg uses the first candidate
+            it can stand at); by default :func:`default_stance`.
+        """
         super().__init__(chains)
         if not chains.is_standard_layout:
             raise KinematicsError(
@@ -530,10 +664,6 @@ class ClosedFormLegIK(LegIKSolver):
         psi_b = np.arctan2(f[:, 2], f[:, 0])
         d = t[:, 1, 1] + t[:, 2, 1] + f[:, 1]
         q2_base = s2 * (psi_b - psi_a)
-        self._candidates = [(True, -1.0), (True, 1.0), (False, -1.0), (False, 1.0)]
-        forward_start = np.where(s2 > 0, q2_base, q2_base - math.pi)
-        if not _forward_knee_possible(chains.lower[:, 2], chains.upper[:, 2], forward_start):
-            self._candidates = [c for c in self._candidates if c[1] < 0]
 
         # Everything that depends on the geometry only, leg-major: the work arrays of
         # _solve_candidate have shape (4, B), so these (4, 1) constants broadcast along the long
@@ -554,14 +684,30 @@ class ClosedFormLegIK(LegIKSolver):
         self._inv_len_prod2 = 1.0 / self._len_prod2
         self._zero, self._one, self._minus_one = column(0.0), column(1.0), column(-1.0)
         self._tiny = column(1e-300)
-        # Per knee branch sigma: (s2 sigma, -s1 sigma), the signs of alpha in q2 and gamma in q1.
-        self._branch_signs = {
-            sigma: (column(s2 * sigma), column(-s1 * sigma)) for sigma in (-1.0, 1.0)
-        }
         # (3, 4, 1) for the (3, 4, B) joint array.
         self._centre_t = np.ascontiguousarray(self._centre.T[:, :, None])
         self._lower_t = np.ascontiguousarray(chains.lower.T[:, :, None])
         self._upper_t = np.ascontiguousarray(chains.upper.T[:, :, None])
+
+        # The knee branch, once: per leg sigma = the bend; its signs (s2 sigma, -s1 sigma) are
+        # those of alpha in q2 and gamma in q1.
+        self._s1, self._s2 = s1, s2
+        stances = _check_stance(stance, chains)
+        ok = np.zeros((len(stances), NUM_LEGS, 2), dtype=bool)
+        for column_index, bend in enumerate((KNEE_BACKWARD, KNEE_FORWARD)):
+            signs = self._branch_signs(np.full(NUM_LEGS, float(bend)))
+            for below in (True, False):
+                _, within, residual = self._solve_candidate(stances, below, signs)
+                ok[..., column_index] |= within & (residual < REACH_TOLERANCE)
+        self._knee_bends = _frozen(choose_knee_bends(_first_feasible(ok)[1]))
+        self._signs = self._branch_signs(self._knee_bends.astype(float))
+
+    def _branch_signs(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(4, 1) columns s2 sigma and -s1 sigma for a knee branch sigma per leg, shape (4,)."""
+        return (
+            np.ascontiguousarray(self._s2 * sigma).reshape(-1, 1),
+            np.ascontiguousarray(-self._s1 * sigma).reshape(-1, 1),
+        )
 
     def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
         """Closed-form solution; ``q_seed`` is ignored. See the class docstring."""
@@ -592,26 +738,24 @@ class ClosedFormLegIK(LegIKSolver):
         )
 
     def _solve_block(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Candidates in order of preference for targets (B, 4, 3); see the class docstring."""
-        below, sigma = self._candidates[0]
-        q, within, residual = self._solve_candidate(targets, below, sigma)
-        for below, sigma in self._candidates[1:]:
-            if within.all():
-                break
-            # Only the robots with a leg still outside its limits try the next candidate.
-            rows = np.flatnonzero(~within.all(axis=1))
-            q_c, within_c, residual_c = self._solve_candidate(targets[rows], below, sigma)
-            take = within_c & ~within[rows]
-            q[rows] = np.where(take[..., None], q_c, q[rows])
-            residual[rows] = np.where(take, residual_c, residual[rows])
-            within[rows] |= take
+        """Foot below, else above, on each leg's knee branch, for targets (B, 4, 3)."""
+        q, within, residual = self._solve_candidate(targets, True, self._signs)
+        if within.all():
+            return q, within, residual
+        # Only the robots with a leg outside its limits try the foot above the abduction axis.
+        rows = np.flatnonzero(~within.all(axis=1))
+        q_c, within_c, residual_c = self._solve_candidate(targets[rows], False, self._signs)
+        take = within_c & ~within[rows]
+        q[rows] = np.where(take[..., None], q_c, q[rows])
+        residual[rows] = np.where(take, residual_c, residual[rows])
+        within[rows] |= take
         return q, within, residual
 
     def _solve_candidate(
-        self, targets: np.ndarray, below: bool, sigma: float
+        self, targets: np.ndarray, below: bool, signs: tuple[np.ndarray, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One branch for targets (B, 4, 3): foot below/above the abduction axis, knee
-        sigma = -1 (backward) or +1 (forward).
+        """One branch for targets (B, 4, 3): foot below/above the abduction axis, knee branch
+        given by ``signs`` (:meth:`_branch_signs`).
 
         Works leg-major on contiguous (4, B) arrays (and a (3, 4, B) joint array): per-leg
         constants then broadcast along the long axis, which is several times faster for big
@@ -643,7 +787,7 @@ class ClosedFormLegIK(LegIKSolver):
         span += self._len_sum2
         np.maximum(span, self._tiny, out=span)
         np.sqrt(span, out=span)
-        knee_sign, hip_sign = self._branch_signs[sigma]
+        knee_sign, hip_sign = signs
         # q2 = s2 (psi_b - psi_a + sigma alpha), alpha = acos(cos_knee) in [0, pi].
         np.multiply(np.arccos(cos_knee), knee_sign, out=joints[2])
         joints[2] += self._q2_base
@@ -685,16 +829,27 @@ class NumericLegIK(LegIKSolver):
 
     Each iteration evaluates the forward kinematics and the analytic Jacobian (column k =
     world axis k x (foot - joint k origin)), solves ``(J^T J + lambda^2 I) dq = J^T e`` per leg
-    and accepts the step only if it reduces the error; the damping ``lambda`` [m] shrinks by
-    ``damping_decrease`` on success and grows by ``damping_increase`` on failure. A step is at
-    most ``max_step`` rad (a trust region, not a clip of the result). Legs stop when the residual
-    falls below ``tolerance`` or when the damping exceeds ``max_damping`` (no further progress:
-    the closest point of an unreachable target). All legs of all robots are solved together,
-    for at most ``max_iterations`` iterations.
+    and accepts the step only if it reduces the error and keeps the knee on the leg's branch;
+    the damping ``lambda`` [m] shrinks by ``damping_decrease`` on success and grows by
+    ``damping_increase`` on failure. A step is at most ``max_step`` rad (a trust region, not a
+    clip of the result). Legs stop when the residual falls below ``tolerance`` or when the
+    damping exceeds ``max_damping`` (no further progress: the closest point of an unreachable
+    target). All legs of all robots are solved together, for at most ``max_iterations``
+    iterations.
+
+    Knee branch. The knee angle ``q2*`` of the straight leg (:func:`knee_straight_angles`)
+    splits the knee's turn into two half-turns, one per branch: ``wrap(q2 - q2*)`` in (0, pi) or
+    in (-pi, 0). The branch of each leg is chosen once, here: the standing pose ``stance`` is
+    solved on both half-turns, and :func:`choose_knee_bends` picks from the solutions that lie
+    within the joint limits (mirrored legs alike, backward knee first). Every solve then starts
+    on that half-turn (a seed on the other one has its knee reflected about ``q2*``, which
+    keeps the hip-to-foot distance) and rejects any step that would leave it, so a solution
+    on the other branch is never returned, whatever the seed. Without a ``q_seed`` the solve
+    starts from the standing solution (:attr:`q_default`); warm-start from the previous
+    solution for speed.
 
     Joint limits are not enforced during the iteration; the result is wrapped to within pi of
-    each range centre and flagged ``within_limits``. The branch found is the one the seed leads
-    to: warm-start from the previous solution (``q_seed``) for continuity.
+    each range centre and flagged ``within_limits``.
     """
 
     def __init__(
@@ -709,6 +864,7 @@ class NumericLegIK(LegIKSolver):
         max_damping: float = 1e2,
         max_step: float = 0.5,
         q_default: np.ndarray | None = None,
+        stance: np.ndarray | None = None,
     ) -> None:
         """Args:
         chains: leg geometry.
@@ -719,8 +875,11 @@ class NumericLegIK(LegIKSolver):
         damping_increase: factor applied to lambda after a rejected step (> 1).
         max_damping: lambda above which a leg is considered stalled [m].
         max_step: largest joint step per iteration (infinity norm) [rad].
-        q_default: seed (4, 3) [rad] used when ``solve`` gets no ``q_seed``; by default
-            the centre of each joint range with the knee bent backward.
+        q_default: seed (4, 3) [rad] used when ``solve`` gets no ``q_seed`` (its knees are
+            brought onto the chosen branch); by default the solution at the standing pose.
+        stance: standing foot positions (4, 3) or several candidates (K, 4, 3) [m], body frame,
+            at which the knee branch of each leg is chosen (each leg uses the first candidate
+            it can stand at); by default :func:`default_stance`.
         """
         super().__init__(chains)
         if max_iterations < 1:
@@ -742,41 +901,105 @@ class NumericLegIK(LegIKSolver):
         self.damping_increase = float(damping_increase)
         self.max_damping = float(max_damping)
         self.max_step = float(max_step)
+        straight, effective = knee_straight_angles(chains)
+        self.knee_straight_angle = _frozen(straight)
+        """Shape (4,): knee angle of the straight leg [rad] (the branches' boundary)."""
+        self._knee_shift = math.pi - straight
+        self._knee_free = _frozen(~effective)
+        self._any_knee_free = bool(self._knee_free.any())
+        stances = _check_stance(stance, chains)
+        standing = self._choose_branches(stances, effective)
         if q_default is None:
-            q_default = self._default_seed()
+            q_default = standing
         else:
             q_default = _check_leg_array("q_default", q_default)
             if q_default.shape != (NUM_LEGS, JOINTS_PER_LEG):
                 raise KinematicsError(f"q_default must have shape (4, 3), got {q_default.shape}")
-        self.q_default = _frozen(np.array(q_default, dtype=float))
+            if not np.isfinite(q_default).all():
+                raise KinematicsError("q_default contains NaN or infinite values")
+        self.q_default = _frozen(self._onto_branch(np.array(q_default, dtype=float)))
 
-    def _default_seed(self) -> np.ndarray:
-        """Range centres, the knee bent 0.6 rad (if continuous) toward a backward knee.
+    # -- the knee branch --------------------------------------------------------------------
 
-        The straight leg is singular for the radial direction, hence the bend.
+    def _on_branch(self, q: np.ndarray) -> np.ndarray:
+        """(..., 4): the knee lies strictly inside the leg's half-turn (always true for a knee
+        that does not change the leg's length)."""
+        inside = self._knee_side * self._knee_offset(q) > 0.0
+        return inside | self._knee_free if self._any_knee_free else inside
+
+    def _knee_offset(self, q: np.ndarray) -> np.ndarray:
+        """(..., 4): knee angle relative to the straight leg, wrapped to [-pi, pi) [rad]."""
+        return np.mod(q[..., 2] + self._knee_shift, _TWO_PI) - math.pi
+
+    def _onto_branch(self, q: np.ndarray) -> np.ndarray:
+        """``q`` with every knee on its branch: reflected about the straight leg if it was on
+        the other one, moved 0.3 rad off a straight or folded knee. A copy."""
+        q = np.array(q, dtype=float)
+        offset = self._knee_offset(q)
+        side = np.broadcast_to(self._knee_side, offset.shape)
+        size = np.abs(offset)
+        # On the boundary itself (a straight or folded leg: singular), step into the branch.
+        size = np.where(size < 1e-6, 0.3, np.where(size > math.pi - 1e-6, math.pi - 0.3, size))
+        q[..., 2] += np.where(side != 0, side * size - offset, 0.0)
+        return q
+
+    def _choose_branches(self, stances: np.ndarray, effective: np.ndarray) -> np.ndarray:
+        """Pick each leg's branch at the standing poses (K, 4, 3); returns the standing q (4, 3).
+
+        Sets ``_knee_side`` (the sign of ``wrap(q2 - q2*)`` on the branch, 0 where the knee
+        does not change the leg's length) and ``_knee_bends``.
         """
-        q = self._centre.copy()
-        knee_free = ~np.isfinite(self._chains.lower[:, 2]) & ~np.isfinite(self._chains.upper[:, 2])
-        if not knee_free.any():
-            return q
-        best = q.copy()
-        for bend in (0.6, -0.6):
-            trial = q.copy()
-            trial[:, 2] += bend
-            pts = joint_positions(self._chains, trial)
-            hip, knee, foot = pts[:, 1], pts[:, 2], pts[:, 3]
-            # Knee behind the hip-foot line in the sagittal (x, z) plane of the body.
-            line = foot - hip
-            rel = knee - hip
-            behind = line[:, 0] * rel[:, 2] - line[:, 2] * rel[:, 0] < 0
-            pick = knee_free & behind
-            best[pick, 2] = trial[pick, 2]
-        return best
+        # Seeds: 0 (or the range centre when 0 is outside the limits) for the abduction and
+        # the hip, or the hip's range centre; the knee a third or two thirds of the way round
+        # its half-turn.
+        lower, upper = self._chains.lower, self._chains.upper
+        base = np.where((lower <= 0.0) & (upper >= 0.0), 0.0, self._centre)
+        seeds = []
+        for hip in (base[:, 1], self._centre[:, 1]):
+            for fraction in (1.0 / 3.0, 2.0 / 3.0):
+                seed = base.copy()
+                seed[:, 1] = hip
+                seed[:, 2] = fraction * math.pi  # offset from the straight knee
+                seeds.append(seed)
+        offsets = np.array(seeds)  # (S, 4, 3)
+        count, legs = len(stances), np.arange(NUM_LEGS)
+        targets = np.broadcast_to(stances[:, None], (count, len(seeds), NUM_LEGS, 3))
+        ok = np.zeros((count, NUM_LEGS, 2), dtype=bool)
+        q_found, bend_found = [], []
+        for side in (1.0, -1.0):
+            self._knee_side = np.where(effective, side, 0.0)
+            seed = offsets.copy()
+            seed[..., 2] = self.knee_straight_angle + side * offsets[..., 2]
+            result = self._solve_from(targets, np.broadcast_to(seed, targets.shape).copy())
+            # Per stance and leg the best seed: within the limits first, then the residual.
+            score = result.residual + np.where(result.ok, 0.0, 1e3)
+            best = np.argmin(score, axis=1)[:, None]  # (K, 1, 4)
+            q = np.take_along_axis(result.q, best[..., None], axis=1)[:, 0]  # (K, 4, 3)
+            good = np.take_along_axis(result.ok, best, axis=1)[:, 0]  # (K, 4)
+            bend = knee_bend(self._chains, q)
+            ok[..., 0] |= good & (bend == KNEE_BACKWARD)
+            ok[..., 1] |= good & (bend == KNEE_FORWARD)
+            q_found.append(q)
+            bend_found.append(bend)
+        first, feasible = _first_feasible(ok)
+        bends = choose_knee_bends(feasible)
+        # The half-turn that gives the chosen bend at that stance (the first if both do).
+        plus_bend, minus_bend = bend_found[0][first, legs], bend_found[1][first, legs]
+        minus = (minus_bend == bends) & (plus_bend != bends)
+        self._knee_side = np.where(effective, np.where(minus, -1.0, 1.0), 0.0)
+        # A leg that stands with neither bend keeps the one its half-turn actually gives.
+        unmatched = ~minus & (plus_bend != bends) & (plus_bend != 0)
+        self._knee_bends = _frozen(np.where(unmatched, plus_bend, bends))
+        return np.where(minus[:, None], q_found[1][first, legs], q_found[0][first, legs])
+
+    # -- solving ----------------------------------------------------------------------------
 
     def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
-        """Iterative solution from ``q_seed`` (or the default seed). See the class docstring."""
+        """Iterative solution from ``q_seed`` (or :attr:`q_default`), on each leg's knee branch.
+
+        See the class docstring.
+        """
         targets = _check_targets(targets)
-        batch = targets.shape[:-2]
         if q_seed is None:
             q = np.broadcast_to(self.q_default, targets.shape).copy()
         else:
@@ -789,6 +1012,13 @@ class NumericLegIK(LegIKSolver):
                 raise KinematicsError(
                     f"q_seed shape {q_seed.shape} does not match targets {targets.shape}"
                 ) from exc
+            if not self._on_branch(q).all():
+                q = self._onto_branch(q)
+        return self._solve_from(targets, q)
+
+    def _solve_from(self, targets: np.ndarray, q: np.ndarray) -> IKResult:
+        """Levenberg-Marquardt from ``q`` (on the branch) for targets (..., 4, 3)."""
+        batch = targets.shape[:-2]
         chains = self._chains
         eye = np.eye(3)
         tol2 = self.tolerance**2
@@ -810,8 +1040,9 @@ class NumericLegIK(LegIKSolver):
             foot_t, jac_t, _ = _chain_pass(chains, q_try, jacobian=True)
             error_t = targets - foot_t
             err2_t = np.einsum("...i,...i->...", error_t, error_t)
-            # Accept only real progress (guards against endless rounding-level "improvements").
-            accept = active & (err2_t < err2 * (1.0 - 1e-12))
+            # Accept only real progress (guards against endless rounding-level "improvements")
+            # that keeps the knee on its branch.
+            accept = active & (err2_t < err2 * (1.0 - 1e-12)) & self._on_branch(q_try)
             acc3 = accept[..., None]
             q = np.where(acc3, q_try, q)
             error = np.where(acc3, error_t, error)
@@ -835,11 +1066,17 @@ class NumericLegIK(LegIKSolver):
         )
 
 
-def make_leg_ik(chains: LegChains) -> LegIKSolver:
-    """The closed form for the standard layout, else the numeric solver."""
+def make_leg_ik(chains: LegChains, *, stance: np.ndarray | None = None) -> LegIKSolver:
+    """The closed form for the standard layout, else the numeric solver.
+
+    Args:
+        chains: leg geometry.
+        stance: standing foot positions (4, 3) or candidates (K, 4, 3) [m] at which each leg's
+            knee branch is chosen (see the solvers); by default :func:`default_stance`.
+    """
     if chains.is_standard_layout:
         try:
-            return ClosedFormLegIK(chains)
+            return ClosedFormLegIK(chains, stance=stance)
         except KinematicsError:
             pass  # degenerate sagittal geometry: the numeric solver still works
-    return NumericLegIK(chains)
+    return NumericLegIK(chains, stance=stance)

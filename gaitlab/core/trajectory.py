@@ -40,11 +40,12 @@ Relation to the paper (ERRATA, eqs. 14-15). For ψ = 0 and the feet on a rectang
 the direction of S_i is exactly the corrected eq. 14-15 angle, +σ for the front legs and -σ for
 the hind legs with σ = γ = d atan2(h, 2r + d b) on the right and σ = ξ = d atan2(h, 2r - d b) on
 the left (:func:`stride_angles`); the printed single sign crabs instead of turning. Two things
-change: the stride length is scaled by |p_i - c| / r (the refinement ERRATA mentions; with one
-S_L for every leg the outer feet are too short and the inner ones too long, and the A1 turned on
-a circle 14 % too wide at r = 0.5 m and 25 % at r = 1 m), and with sidewalk the centre turns with
-ψ (today's ``Rz(σ) Rz(ψ)`` rotated each leg's stride by ψ + σ, which is not a rigid motion when
-ψ ≠ 0). Finally P = P_2 + P_idle (eq. 16).
+differ from eqs. 13-15: the stride length is scaled by |p_i - c| / r (the refinement ERRATA
+mentions; with one S_L for every leg the outer feet stride too short and the inner ones too
+long, and the A1 in PyBullet turned on circles 14 % too wide at r = 0.5 m and 25 % at r = 1 m),
+and with sidewalk the centre turns with ψ (``Rz(σ) Rz(ψ)`` of eqs. 13 and 15 turns each leg's
+stride to ψ + σ, which is not a rigid motion when ψ ≠ 0; the body centre's motion is the same
+in both). Finally P = P_2 + P_idle (eq. 16).
 
 d = +1 turns counter-clockwise seen from above (positive yaw, centre of the turn on the left).
 """

@@ -16,15 +16,27 @@ Leg detection rules:
   only: the collision sphere farthest from the knee if there is one (foot point = sphere centre,
   foot radius = its radius), else the deepest such link farthest from the knee (its origin,
   radius 0).
+
+Reading the file: lenient where the ecosystem is, strict where it matters. A joint whose lower
+limit lies above its upper limit is loaded as unlimited, as PyBullet does, and a file that is
+not well-formed XML but that yourdfpy recovers is read as recovered; each load that needed such
+leniency logs one warning (logger ``gaitlab.robot.model``; on a program without logging set up,
+one line on stderr) naming the file and the joints. The file is the user's to fix, not the
+calling program's, hence logging rather than :mod:`warnings`. yourdfpy's own log lines are
+captured, never printed; every :class:`~gaitlab.errors.RobotModelError` about a file names the
+file and, where there is one, the URDF joint or link.
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import os
 import re
+import threading
 import xml.etree.ElementTree as ET
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -40,9 +52,11 @@ from gaitlab.core.kinematics import (
     make_leg_ik,
 )
 from gaitlab.core.legs import IS_FRONT, IS_LEFT, JOINTS_PER_LEG, LEG_NAMES, NUM_LEGS
-from gaitlab.errors import RobotModelError
+from gaitlab.errors import KinematicsError, RobotModelError
 
 __all__ = ["RobotModel", "leg_index_for_corner"]
+
+_log = logging.getLogger(__name__)
 
 _LEG_JOINT_TYPES = ("revolute", "continuous")
 _MIN_LINK_LENGTH = 1e-6  # [m]
@@ -150,7 +164,7 @@ class RobotModel:
         urdf_index = np.array([[index[n] for n in leg] for leg in names], dtype=np.intp)
         urdf_index.setflags(write=False)
         object.__setattr__(self, "_urdf_index", urdf_index)
-        object.__setattr__(self, "ik", make_leg_ik(self.chains))
+        object.__setattr__(self, "ik", make_leg_ik(self.chains, stance=self._standing_poses()))
 
     def __repr__(self) -> str:
         return (
@@ -173,7 +187,34 @@ class RobotModel:
                 three revolute joints (the message says what was found).
         """
         path = Path(path)
-        urdf = _load_urdf(path)
+        urdf, xml_problem = _load_urdf(path)
+        try:
+            model = cls._from_parsed(path, urdf, name)
+        except RobotModelError as exc:
+            if xml_problem is None:
+                raise
+            raise RobotModelError(
+                f"{exc} (the file is not well-formed XML: {xml_problem})"
+            ) from exc
+        lenient = []
+        if xml_problem is not None:
+            lenient.append(f"not well-formed XML ({xml_problem}), read as yourdfpy recovers it")
+        reversed_limits = [
+            f"'{j.name}' ({j.limit.lower:g} > {j.limit.upper:g})"
+            for j in urdf.robot.joints
+            if _has_reversed_limits(j)
+        ]
+        if reversed_limits:
+            lenient.append(
+                f"joint(s) {', '.join(reversed_limits)} have the lower limit above the upper "
+                "limit; loaded as unlimited, as PyBullet does"
+            )
+        if lenient:
+            _log.warning("%s: %s", path, "; ".join(lenient))
+        return model
+
+    @classmethod
+    def _from_parsed(cls, path: Path, urdf: yourdfpy.URDF, name: str | None) -> RobotModel:
         robot = urdf.robot
         links = {link.name: link for link in robot.links}
         for joint in robot.joints:
@@ -199,15 +240,20 @@ class RobotModel:
 
         for leg in legs:
             _check_link_lengths(path, leg)
+            _check_numbers(path, leg)
         lower = np.array([[_limit(j, "lower") for j in leg.joints] for leg in legs])
         upper = np.array([[_limit(j, "upper") for j in leg.joints] for leg in legs])
-        chains = LegChains(
-            joint_origins=np.stack([leg.origins for leg in legs]),
-            joint_axes=np.array([[_axis(path, j) for j in leg.joints] for leg in legs]),
-            foot_offset=np.stack([leg.foot_offset for leg in legs]),
-            lower=lower,
-            upper=upper,
-        )
+        try:
+            chains = LegChains(
+                joint_origins=np.stack([leg.origins for leg in legs]),
+                joint_axes=np.array([[_axis(path, j) for j in leg.joints] for leg in legs]),
+                foot_offset=np.stack([leg.foot_offset for leg in legs]),
+                lower=lower,
+                upper=upper,
+            )
+        except KinematicsError as exc:  # _check_numbers should have named the joint already
+            joints = ", ".join(j.name for leg in legs for j in leg.joints)
+            raise RobotModelError(f"{path}: legs [{joints}]: {exc}") from exc
         joint_names = tuple(tuple(j.name for j in leg.joints) for leg in legs)
         return cls(
             name=name or robot.name or path.stem,
@@ -300,21 +346,38 @@ class RobotModel:
         return float(y[IS_LEFT].mean() - y[~IS_LEFT].mean())
 
     @cached_property
+    def _candidate_heights(self) -> tuple[float, ...]:
+        """Standing heights [m] with the feet below the hips at 75 %, 70 %, 80 %, ... of the
+        reach (:data:`_NOMINAL_REACH_FRACTIONS`), in order of preference."""
+        hip_pitch_z = self._straight_leg[:, 1, 2]
+        return tuple(
+            float(np.min(self.foot_radius - hip_pitch_z + fraction * self.max_leg_reach))
+            for fraction in _NOMINAL_REACH_FRACTIONS
+        )
+
+    def _standing_poses(self) -> np.ndarray:
+        """(K, 4, 3): the neutral stance at each candidate height, where the IK chooses each
+        leg's knee branch (the first pose a leg can stand at within its limits decides)."""
+        return np.stack([self.neutral_feet(height) for height in self._candidate_heights])
+
+    @cached_property
     def nominal_body_height(self) -> float:
         """A sensible standing height [m]: feet straight below the hips at ~75 % of the reach.
 
         If that stance violates the joint limits, other fractions of the reach (0.5 to 0.9) are
         tried; the first that works is used.
         """
-        hip_pitch_z = self._straight_leg[:, 1, 2]
-        candidates = [
-            float(np.min(self.foot_radius - hip_pitch_z + fraction * self.max_leg_reach))
-            for fraction in _NOMINAL_REACH_FRACTIONS
-        ]
-        for height in candidates:
+        for height in self._candidate_heights:
             if not self._stance_failures(height):
                 return height
-        return candidates[0]
+        return self._candidate_heights[0]
+
+    @property
+    def knee_bends(self) -> np.ndarray:
+        """Shape (4,): each leg's knee bend, -1 backward (knee behind the hip-foot line) or +1
+        forward, chosen once from the joint limits at the standing pose (mirrored legs alike)
+        and used by every IK solution (:mod:`gaitlab.core.kinematics`)."""
+        return self.ik.knee_bends
 
     def _stance_failures(self, body_height: float) -> list[str]:
         result = self.ik.solve(self.neutral_feet(body_height))
@@ -333,15 +396,24 @@ class RobotModel:
         try:
             height = float(body_height)
         except (TypeError, ValueError) as exc:
-            raise RobotModelError(f"body height must be a number, got {body_height!r}") from exc
+            raise RobotModelError(
+                f"{self._where}: body height must be a number, got {body_height!r}"
+            ) from exc
         if not (math.isfinite(height) and height > 0):
-            raise RobotModelError(f"body height must be a positive length in m, got {height}")
+            raise RobotModelError(
+                f"{self._where}: body height must be a positive length in m, got {height}"
+            )
         failures = self._stance_failures(height)
         if failures:
             raise RobotModelError(
-                f"{self.name}: neutral stance at body height {height:.3f} m is not feasible: "
+                f"{self._where}: neutral stance at body height {height:.3f} m is not feasible: "
                 + "; ".join(failures)
             )
+
+    @property
+    def _where(self) -> str:
+        """The robot in messages: its name and URDF file."""
+        return self.name if self.urdf_path is None else f"{self.name} ({self.urdf_path})"
 
     # ------------------------------------------------------------- kinematics
 
@@ -380,26 +452,70 @@ class RobotModel:
 # ---------------------------------------------------------------------- URDF parsing helpers
 
 
-def _load_urdf(path: Path) -> yourdfpy.URDF:
+_YOURDFPY_LOGGERS = ("yourdfpy", "yourdfpy.urdf")
+_RECOVERED = "Using different parsing approach."  # yourdfpy's line when lxml gave up
+
+
+class _ThreadRecords(logging.Filter):
+    """Keeps the records logged by one thread (and drops them from the log); others pass."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.thread = threading.get_ident()
+        self.records: list[logging.LogRecord] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.thread != self.thread:
+            return True
+        self.records.append(record)
+        return False
+
+
+@contextlib.contextmanager
+def _yourdfpy_log_captured() -> Iterator[list[logging.LogRecord]]:
+    """Capture what yourdfpy logs from this thread (it would reach stderr through logging's
+    last-resort handler); other threads' records are left alone."""
+    capture = _ThreadRecords()
+    loggers = [logging.getLogger(name) for name in _YOURDFPY_LOGGERS]
+    for logger in loggers:
+        logger.addFilter(capture)
+    try:
+        yield capture.records
+    finally:
+        for logger in loggers:
+            logger.removeFilter(capture)
+
+
+def _load_urdf(path: Path) -> tuple[yourdfpy.URDF, str | None]:
+    """The parsed URDF and, if the file is not well-formed XML but yourdfpy recovered it, the
+    XML problem (else None)."""
     if not path.is_file():
         raise RobotModelError(f"URDF file not found: {path}")
-    try:
-        urdf = yourdfpy.URDF.load(
-            str(path),
-            load_meshes=False,
-            build_scene_graph=False,
-            build_collision_scene_graph=False,
-            load_collision_meshes=False,
-        )
-    except Exception as exc:  # yourdfpy raises TypeError, KeyError, ... on bad input
-        raise RobotModelError(f"cannot parse URDF {path}: {_parse_problem(path, exc)}") from exc
+    with _yourdfpy_log_captured() as records:
+        try:
+            urdf = yourdfpy.URDF.load(
+                str(path),
+                load_meshes=False,
+                build_scene_graph=False,
+                build_collision_scene_graph=False,
+                load_collision_meshes=False,
+            )
+        except Exception as exc:  # yourdfpy raises TypeError, KeyError, ... on bad input
+            raise RobotModelError(f"cannot parse URDF {path}: {_parse_problem(path, exc)}") from exc
     if urdf.robot is None or not urdf.robot.links:
         raise RobotModelError(f"cannot parse URDF {path}: no <robot> with links found")
-    return urdf
+    messages = [r.getMessage() for r in records]
+    problem = None
+    if _RECOVERED in messages:
+        # lxml's message comes first, e.g. "Extra content at the end of the document, line 2,
+        # column 41 (robot.urdf, line 2)"; the file name in parentheses is ours to give.
+        first = next((m for m in messages if m != _RECOVERED), "")
+        problem = re.sub(r"\s*\([^()]*, line \d+\)$", "", first) or "unknown problem"
+    return urdf, problem
 
 
 def _parse_problem(path: Path, exc: Exception) -> str:
-    """A readable reason why yourdfpy could not read the file."""
+    """A readable reason why yourdfpy could not read the file, naming the joint or link."""
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as xml_exc:
@@ -408,9 +524,78 @@ def _parse_problem(path: Path, exc: Exception) -> str:
         return f"cannot read the file ({os_exc})"
     if root.tag != "robot":
         return f"the top element is <{root.tag}>, not <robot>"
+    problem = _xml_problem(root)
+    if problem is not None:
+        return problem
     if isinstance(exc, KeyError):
         return f"missing attribute {exc}"
     return f"{type(exc).__name__}: {exc}"
+
+
+# Numeric attributes yourdfpy reads: (element path below a joint or link, attribute, count).
+_JOINT_NUMBERS = (
+    ("origin", "xyz", 3),
+    ("origin", "rpy", 3),
+    ("axis", "xyz", 3),
+    ("limit", "lower", 1),
+    ("limit", "upper", 1),
+    ("limit", "effort", 1),
+    ("limit", "velocity", 1),
+    ("dynamics", "damping", 1),
+    ("dynamics", "friction", 1),
+    ("mimic", "multiplier", 1),
+    ("mimic", "offset", 1),
+)
+_LINK_NUMBERS = (
+    ("inertial/origin", "xyz", 3),
+    ("inertial/origin", "rpy", 3),
+    ("inertial/mass", "value", 1),
+    ("visual/origin", "xyz", 3),
+    ("visual/origin", "rpy", 3),
+    ("collision/origin", "xyz", 3),
+    ("collision/origin", "rpy", 3),
+    ("visual/geometry/box", "size", 3),
+    ("collision/geometry/box", "size", 3),
+    ("visual/geometry/sphere", "radius", 1),
+    ("collision/geometry/sphere", "radius", 1),
+    ("visual/geometry/cylinder", "radius", 1),
+    ("visual/geometry/cylinder", "length", 1),
+    ("collision/geometry/cylinder", "radius", 1),
+    ("collision/geometry/cylinder", "length", 1),
+    ("visual/geometry/mesh", "scale", 3),
+    ("collision/geometry/mesh", "scale", 3),
+)
+
+
+def _xml_problem(root: ET.Element) -> str | None:
+    """The first structural problem of a <robot> that yourdfpy chokes on, naming the element."""
+    for kind, numbers in (("link", _LINK_NUMBERS), ("joint", _JOINT_NUMBERS)):
+        for index, element in enumerate(root.findall(kind)):
+            name = element.get("name")
+            if not name:
+                return f"<{kind}> number {index + 1} has no name"
+            if kind == "joint":
+                if element.get("type") is None:
+                    return f"joint '{name}' has no type"
+                for role in ("parent", "child"):
+                    tag = element.find(role)
+                    if tag is None or not tag.get("link"):
+                        return f"joint '{name}' has no <{role} link=...>"
+            for where, attribute, count in numbers:
+                for tag in element.findall(where):
+                    text = tag.get(attribute)
+                    if text is None:
+                        continue
+                    try:
+                        values = [float(v) for v in text.split()]
+                    except ValueError:
+                        values = []
+                    if len(values) != count:
+                        expected = "a number" if count == 1 else f"{count} numbers"
+                        return (
+                            f"{kind} '{name}': <{where} {attribute}=\"{text}\"> is not {expected}"
+                        )
+    return None
 
 
 def _find_legs(
@@ -521,7 +706,7 @@ def _limit(joint: yourdfpy.Joint, which: str) -> float:
     """Joint limit [rad, N m or rad/s]; +-inf when absent (and for continuous positions)."""
     limit = joint.limit
     if which in ("lower", "upper"):
-        if joint.type == "continuous" or limit is None:
+        if joint.type == "continuous" or limit is None or _has_reversed_limits(joint):
             return -math.inf if which == "lower" else math.inf
         lower, upper = limit.lower, limit.upper
         if lower is None and upper is None:
@@ -530,6 +715,35 @@ def _limit(joint: yourdfpy.Joint, which: str) -> float:
         return 0.0 if value is None else float(value)  # URDF default for a missing bound
     value = None if limit is None else getattr(limit, which)
     return math.inf if value is None else float(value)
+
+
+def _has_reversed_limits(joint: yourdfpy.Joint) -> bool:
+    """lower > upper: PyBullet loads such a joint without limits, and so does gaitlab."""
+    limit = joint.limit
+    if joint.type not in ("revolute", "prismatic") or limit is None:
+        return False
+    return limit.lower is not None and limit.upper is not None and limit.lower > limit.upper
+
+
+def _check_numbers(path: Path, leg: _FoundLeg) -> None:
+    """Every number of a leg is finite (yourdfpy reads "nan" and "inf" as numbers)."""
+    for joint, origin in zip(leg.joints, leg.origins, strict=True):
+        if not np.isfinite(origin).all():
+            raise RobotModelError(f"{path}: joint '{joint.name}': origin is not finite")
+        if joint.axis is not None and not np.isfinite(np.asarray(joint.axis, float)).all():
+            raise RobotModelError(f"{path}: joint '{joint.name}': axis is not finite")
+        limit = joint.limit
+        for attribute in ("lower", "upper", "effort", "velocity"):
+            value = None if limit is None else getattr(limit, attribute)
+            if value is not None and math.isnan(value):
+                raise RobotModelError(f"{path}: joint '{joint.name}': limit {attribute} is NaN")
+    if not np.isfinite(leg.foot_offset).all():
+        raise RobotModelError(f"{path}: foot link '{leg.foot_link}': position is not finite")
+    if not (math.isfinite(leg.foot_radius) and leg.foot_radius >= 0):
+        raise RobotModelError(
+            f"{path}: foot link '{leg.foot_link}': collision sphere radius {leg.foot_radius} "
+            "is not a length >= 0"
+        )
 
 
 def _find_foot(
