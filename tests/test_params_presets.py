@@ -196,6 +196,35 @@ def test_missing_keys_take_defaults():
     assert preset.params == GaitParams(beta=3.0)
 
 
+FEEDBACK_GAINS = ("posture_gain", "posture_rate_gain", "heading_gain")
+
+
+def test_feedback_is_off_in_every_bundled_preset_and_round_trips(tmp_path):
+    """The paper's open loop: presets written before the feedback existed load with it off."""
+    for path in sorted(bundled_dir("presets").glob("*.json")):
+        doc = json.loads(path.read_text())
+        assert not set(FEEDBACK_GAINS) & set(doc["params"])  # files without the keys ...
+        p = load_preset(path).params
+        assert all(getattr(p, k) == 0.0 for k in FEEDBACK_GAINS)  # ... mean "off"
+        assert not p.posture_feedback and not p.heading_feedback
+    on = GaitParams(posture_gain=0.5, posture_rate_gain=0.025, heading_gain=5.0)
+    save_preset(tmp_path / "on.json", Preset("on", on))
+    doc = json.loads((tmp_path / "on.json").read_text())
+    assert doc["params"]["posture_max_angle"] == 15.0  # shown in degrees, shortest form
+    assert doc["units"]["heading_max_rate"] == "deg/s"
+    assert load_preset(tmp_path / "on.json").params == on
+    assert on.posture_feedback and on.heading_feedback
+
+
+def test_feedback_gains_are_ordinary_parameters():
+    assert parse_assignment("heading_max_rate=45") == ("heading_max_rate", math.radians(45))
+    assert parse_assignment("posture_gain=0.8") == ("posture_gain", 0.8)
+    with pytest.raises(ParameterError, match=r"posture_max_angle: 40 deg is outside"):
+        parse_assignment("posture_max_angle=40")
+    with pytest.raises(ParameterError, match="posture_gain"):
+        GaitParams(posture_gain=-0.1)
+
+
 def test_missing_file_and_directory_errors(tmp_path):
     with pytest.raises(PresetError, match="no such preset"):
         load_preset(tmp_path / "none.json")

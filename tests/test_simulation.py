@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from gaitlab.app.experiments import record
+from gaitlab.app.experiments import BALANCE_GAINS, record
 from gaitlab.app.runner import RunMode, Runner
 from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.backends.pybullet_backend import PyBulletBackend
@@ -150,3 +150,44 @@ def test_experiment_gaits_writes_metrics_and_plots(tmp_path):
     png = out / "gaits_cog.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert "trot" in r.stdout
+    assert doc["feedback"]["balance"] == "off" and doc["feedback"]["gains"] is None
+    assert all(run["schedule"][0]["params"]["posture_gain"] == 0.0 for run in runs)
+    for m in metrics.values():
+        assert m["roll_rms_deg"] >= 0.0 and m["pitch_rms_deg"] >= 0.0
+
+
+# -- feedback beyond the paper (issue 10) ------------------------------------------------------
+
+
+def test_the_bound_falls_open_loop_and_stays_up_with_posture_feedback(a1):
+    gallop = PresetLibrary().load("gallop").params
+    assert walk(a1, gallop, 2.0).fell  # the paper's open loop on the A1: falls at 1 s
+    rec = walk(a1, gallop.replace(**BALANCE_GAINS), 5.0)
+    assert not rec.fell
+    assert rec.position[-1, 0] - rec.position[0, 0] > 1.0
+    assert np.degrees(np.std(rec.rpy[:, 1])) < 5.0  # pitch RMS [deg]
+
+
+@pytest.mark.slow
+def test_heading_hold_keeps_a_20_s_walk_on_course(a1):
+    walk_params = PresetLibrary().load("walk").params
+    open_loop = walk(a1, walk_params, 20.0)
+    held = walk(a1, walk_params.replace(**BALANCE_GAINS), 20.0)
+    drift = [math.degrees(abs(r.rpy[-1, 2] - r.rpy[0, 2])) for r in (open_loop, held)]
+    assert drift[0] > 5.0 and drift[1] < 5.0
+
+
+def test_experiment_balance_on_records_the_feedback_and_its_gains(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "stride"
+    cmd = [sys.executable, "-m", "gaitlab.app.cli", "experiment", "stride", "--balance", "on"]
+    r = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["feedback"]["balance"] == "on"
+    assert doc["feedback"]["gains"]["posture_gain"] == BALANCE_GAINS["posture_gain"]
+    assert doc["feedback"]["gains"]["posture_max_angle"] == 15.0  # display units (deg)
+    assert doc["feedback"]["units"]["posture_max_angle"] == "deg"
+    for entry in doc["results"]["runs"][0]["schedule"]:
+        assert entry["params"]["heading_gain"] == BALANCE_GAINS["heading_gain"]
+    assert "feedback on" in r.stdout

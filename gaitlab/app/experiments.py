@@ -9,6 +9,11 @@ same numbers.
 
 Positions are those of the body (trunk link) origin in the world frame; the paper calls it the
 CoG. Nothing here is tuned to match the paper: its robot is not the A1 (see ``report.md``).
+
+The paper's gait is open loop, and so is every experiment by default. ``balance=True``
+(``gaitlab experiment NAME --balance on``) runs the same schedules with the posture and heading
+feedback of :mod:`gaitlab.core.feedback` switched on at :data:`BALANCE_GAINS`; metrics.json then
+says so under "feedback" and every run's schedule lists the gains.
 """
 
 from __future__ import annotations
@@ -28,14 +33,15 @@ from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.atomicfile import atomic_write_text
 from gaitlab.backends.base import Backend
 from gaitlab.core.analysis import relative_liftoff_phases
+from gaitlab.core.feedback import commanded_yaw_rate
 from gaitlab.core.gaits import gait_offsets
-from gaitlab.core.params import GaitParams
+from gaitlab.core.params import SPEC_BY_NAME, GaitParams
 from gaitlab.errors import GaitlabError
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.model import RobotModel
 from gaitlab.robot.presets import PresetLibrary
 
-__all__ = ["EXPERIMENTS", "Recording", "record", "run_experiment"]
+__all__ = ["BALANCE_GAINS", "EXPERIMENTS", "Recording", "record", "run_experiment"]
 
 CONTROL_RATE = 300.0
 """The paper's control and simulation rate [Hz]."""
@@ -45,6 +51,23 @@ PATTERN_TOLERANCE = 0.1
 """Phase tolerance of the gait-transition measurement [rad] (issue: within 0.1 rad)."""
 
 BackendFactory = Callable[[RobotModel], Backend]
+
+BALANCE_GAINS: dict[str, float] = {
+    "posture_gain": 0.25,
+    "posture_rate_gain": 0.03,
+    "posture_max_angle": SPEC_BY_NAME["posture_max_angle"].default,
+    "heading_gain": 5.0,
+    "heading_max_rate": SPEC_BY_NAME["heading_max_rate"].default,
+}
+"""Feedback gains of ``--balance on`` (SI), tuned on the A1 in PyBullet at 300 Hz (issue 10).
+
+The rate term (0.03 s: levelling angle per rad/s of roll/pitch rate) is what keeps the bound
+up: with it the bound stood 5 s in all 7 conditions tried (friction 0.6 to 1.0, two random
+oscillator starts) for tilt gains 0 to 0.25, and the pace in 6 of 7. The tilt gain is small
+(the Mini Pupper uses 0.8): at 0.5 (rate gain 0.025) the bound fell in 2 of the 7 and the pace
+fell sooner than open loop. A larger rate gain (0.05) slowed the trot to 60-75 % of its
+open-loop distance (most of the trot's pitch-rate power is at 10-20 Hz: foot impacts). Heading
+5 rad/s per rad (spot_mini_mini's yaw term), at most 30 deg/s."""
 
 
 @dataclass(frozen=True)
@@ -217,14 +240,23 @@ class Context:
     out: Path
     presets: PresetLibrary
     seed: int | None
+    balance: dict[str, float] | None = None
+    """Feedback gains laid over every schedule (``--balance on``), or None (open loop)."""
     runs: list[dict[str, Any]] = field(default_factory=list)
 
     def preset(self, name: str) -> GaitParams:
         return self.presets.load(name).params
 
+    @property
+    def loop(self) -> str:
+        """How the gait runs, for plot titles."""
+        return "open loop" if self.balance is None else "posture + heading feedback"
+
     def record(
         self, label: str, schedule: Sequence[tuple[float, GaitParams]], seconds: float
     ) -> Recording:
+        if self.balance is not None:
+            schedule = [(t, p.replace(**self.balance)) for t, p in schedule]
         rec = record(
             self.model,
             schedule,
@@ -265,6 +297,9 @@ def exp_gaits(ctx: Context) -> dict[str, Any]:
             "fell_at": rec.fell_at,
             "fall_reason": rec.fall_reason,
             "mean_speed": _r(d[-1, 0] / seconds, 3),
+            # About the run's mean, over the whole run after the stand-up (a fall included).
+            "roll_rms_deg": _deg(np.std(rec.rpy[:, 0])),
+            "pitch_rms_deg": _deg(np.std(rec.rpy[:, 1])),
             "paper": paper.get(gait, {}),
         }
         label = "gallop (bound)" if gait == "gallop" else gait
@@ -274,7 +309,7 @@ def exp_gaits(ctx: Context) -> dict[str, Any]:
     ax_y.set_ylabel("CoG y [m]")
     ax_y.set_xlabel("t [s]")
     ax_x.legend()
-    ax_x.set_title(f"{ctx.model.name}: Table 2 gaits, open loop")
+    ax_x.set_title(f"{ctx.model.name}: Table 2 gaits, {ctx.loop}")
     for a in (ax_x, ax_y):
         a.grid(alpha=0.3)
     return {"metrics": metrics, "plots": [_save(fig, ctx.out, "gaits_cog.png")]}
@@ -381,6 +416,7 @@ def exp_turning(ctx: Context) -> dict[str, Any]:
                 "commanded_radius": r,
                 "heading_change_deg": _deg(heading),
                 "yaw_rate_deg_s": _deg(heading / (seg - 0.5)),
+                "commanded_yaw_rate_deg_s": _deg(_commanded_yaw_rate(ctx.model, schedule[k][1])),
                 "achieved_radius": _r(arc / abs(heading), 3) if abs(heading) > 1e-3 else None,
                 "turned_the_commanded_way": bool(np.sign(heading) == d),
             }
@@ -446,6 +482,53 @@ def exp_sidewalk(ctx: Context) -> dict[str, Any]:
     return {"metrics": metrics, "plots": [_save(fig, ctx.out, "sidewalk.png")]}
 
 
+def _commanded_yaw_rate(model: RobotModel, params: GaitParams) -> float:
+    """The yaw rate [rad/s] the gait's strides ask for (what heading hold integrates)."""
+    trajectory = GaitGenerator(model, params).prepared.trajectory
+    return commanded_yaw_rate(
+        trajectory.stride_vectors[0], trajectory.p_idle[0], math.pi / params.omega_sw
+    )
+
+
+HEADING_SECONDS = 20.0
+"""Length of each straight run of the heading experiment [s]."""
+HEADING_RUNS: tuple[tuple[str, str, dict[str, float]], ...] = (
+    ("walk", "walk", {}),
+    ("trot", "trot", {}),
+    ("trot_fast", "trot", {"stride_length": 0.12, "omega_sw": 6 * math.pi, "body_height": 0.30}),
+)
+"""(label, preset, changes): the Table 2 walk and trot, and a fast trot that drifts most."""
+
+
+def exp_heading(ctx: Context) -> dict[str, Any]:
+    """20 s straight ahead: walk, trot, fast trot; how far the heading drifts from the start's."""
+    plt = _pyplot()
+    metrics: dict[str, Any] = {}
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for label, preset, changes in HEADING_RUNS:
+        params = ctx.preset(preset).replace(**changes)
+        rec = ctx.record(f"heading_{label}", [(0.0, params)], HEADING_SECONDS)
+        # Commanded straight: the commanded heading is the heading at the start.
+        error = rec.rpy[:, 2] - rec.rpy[0, 2]
+        d = rec.position[:, :2] - rec.position[0, :2]
+        metrics[label] = {
+            "heading_error_deg": _deg(error[-1]),
+            "max_abs_heading_error_deg": _deg(np.abs(error).max()),
+            "distance": _r(np.hypot(*d[-1]), 3),
+            "lateral_deviation": _r(np.abs(d[:, 1]).max(), 3),
+            "fell": rec.fell,
+            "fell_at": rec.fell_at,
+            "changes": {k: SPEC_BY_NAME[k].to_display(v) for k, v in changes.items()},
+        }
+        ax.plot(rec.t, np.degrees(error), label=label)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("heading error [deg]")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{ctx.model.name}: straight ahead for {HEADING_SECONDS:.0f} s, {ctx.loop}")
+    return {"metrics": metrics, "plots": [_save(fig, ctx.out, "heading.png")]}
+
+
 EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "gaits": exp_gaits,
     "frequency": exp_frequency,
@@ -453,6 +536,7 @@ EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "transition": exp_transition,
     "turning": exp_turning,
     "sidewalk": exp_sidewalk,
+    "heading": exp_heading,
 }
 
 
@@ -465,15 +549,21 @@ def run_experiment(
     backend_info: dict[str, Any],
     seed: int | None = None,
     presets: PresetLibrary | None = None,
+    balance: bool = False,
 ) -> dict[str, Any]:
-    """Run one experiment (or "all"), write metrics.json (and report.md for "all")."""
+    """Run one experiment (or "all"), write metrics.json (and report.md for "all").
+
+    ``balance`` runs every schedule with the posture and heading feedback at
+    :data:`BALANCE_GAINS` (not in the paper); metrics.json records it under "feedback".
+    """
     names = list(EXPERIMENTS) if name == "all" else [name]
     if any(n not in EXPERIMENTS for n in names):
         raise GaitlabError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)}, all)")
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {}
+    gains = dict(BALANCE_GAINS) if balance else None
     for n in names:
-        ctx = Context(model, backend_factory, out, presets or PresetLibrary(), seed)
+        ctx = Context(model, backend_factory, out, presets or PresetLibrary(), seed, gains)
         result = EXPERIMENTS[n](ctx)
         result["runs"] = ctx.runs
         results[n] = result
@@ -487,6 +577,14 @@ def run_experiment(
         "initial_oscillator_state": "pattern" if seed is None else "random",
         "seed": seed,
         "backend": backend_info,
+        "feedback": {
+            "balance": "on" if balance else "off",
+            "gains": None
+            if gains is None
+            else {k: SPEC_BY_NAME[k].to_display(v) for k, v in gains.items()},
+            "units": {k: SPEC_BY_NAME[k].shown_unit for k in BALANCE_GAINS},
+            "note": "posture and heading feedback are not in the paper (open loop)",
+        },
         "results": results if name == "all" else results[name],
     }
     atomic_write_text(out / "metrics.json", json.dumps(doc, indent=2, default=_json_default) + "\n")
@@ -511,7 +609,8 @@ def summarize(name: str, doc: dict[str, Any]) -> str:
     """A few lines for the terminal."""
     results = doc["results"] if name == "all" else {name: doc["results"]}
     lines = [
-        f"{doc['robot']}, {doc['control_rate_hz']:.0f} Hz, backend {doc['backend'].get('name')}"
+        f"{doc['robot']}, {doc['control_rate_hz']:.0f} Hz, backend {doc['backend'].get('name')}, "
+        f"feedback {doc['feedback']['balance']}"
     ]
     for exp, result in results.items():
         lines.append(f"{exp}: {json.dumps(result['metrics'], default=_json_default)}")

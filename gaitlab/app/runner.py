@@ -18,6 +18,12 @@
   (large roll or pitch, body too low, body on the ground) stop the gait.
 * A leg whose IK target is unreachable or outside its joint limits keeps its last good target
   (no garbage reaches the backend) and the failure is counted and shown.
+* Optional feedback, not in the paper (:mod:`gaitlab.core.feedback`): with non-zero posture or
+  heading gains, every running tick feeds the newest measured attitude (base orientation: the
+  IMU on hardware) to a :class:`~gaitlab.core.feedback.BalanceFeedback` and hands its foot
+  correction to the generator. With every gain 0 (the default) the loop is the paper's open loop,
+  bit for bit, and costs one flag test per tick. Gains are refused for a backend that measures no
+  orientation.
 """
 
 from __future__ import annotations
@@ -38,8 +44,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from gaitlab.backends.base import Backend, RobotState
+from gaitlab.core.feedback import (
+    Attitude,
+    BalanceFeedback,
+    FeedbackOutput,
+    FootCorrection,
+    commanded_yaw_rate,
+)
 from gaitlab.core.params import GaitParams
-from gaitlab.errors import GaitlabError
+from gaitlab.errors import GaitlabError, ParameterError
 from gaitlab.robot.generator import GaitGenerator, GaitSample, PreparedParams
 
 __all__ = ["FALL_MAX_TILT", "FALL_MIN_HEIGHT_FRACTION", "RunMode", "Runner", "RunnerSnapshot"]
@@ -116,6 +129,8 @@ class RunnerSnapshot:
     """Why the robot is considered fallen, or None."""
     error: str | None = None
     """The last error the loop caught (it keeps running), or None."""
+    feedback: FeedbackOutput | None = None
+    """What the posture and heading feedback did this tick, or None while it is off."""
 
     @property
     def distance(self) -> float:
@@ -172,7 +187,11 @@ class Runner:
         self._command_error: str | None = None
         self.last_param_latency: float | None = None
         """Wall time [s] from the last :meth:`set_params` to the tick that first used it."""
+        self._balance = BalanceFeedback(backend.dt)
+        self._feedback: FeedbackOutput | None = None
+        self._feedback_on = False
         self._reset_now()
+        self._check_feedback(self.generator.prepared.params[0])
 
     # -- inputs (any thread) ----------------------------------------------------------------
 
@@ -186,9 +205,11 @@ class Runner:
         """Validate and queue a new parameter snapshot; used from the next tick on.
 
         Raises:
-            ParameterError, RobotModelError: the running gait is untouched.
+            ParameterError, RobotModelError: the running gait is untouched. Also feedback gains
+                for a backend that measures no body orientation.
         """
         prepared = self.generator.prepare(params)
+        self._check_feedback(prepared.params[0])
         with self._pending_lock:
             self._pending = prepared
             self._pending_since = time.perf_counter()
@@ -316,6 +337,7 @@ class Runner:
         self._ramp = 0.0  # progress of the stride ramp, 0..1
         self._ramp_target = 1.0
         self.generator.set_amplitude(0.0)
+        self._restart_feedback()
         self._rate = 1.0 / self.backend.dt
         self._publish(None, state, error=None)
 
@@ -332,6 +354,7 @@ class Runner:
             since, self._pending_since = self._pending_since, None
         if pending is not None:
             self.generator.apply(pending)
+            self._feedback_params_changed()
             if since is not None:
                 self.last_param_latency = time.perf_counter() - since
 
@@ -389,6 +412,7 @@ class Runner:
         self._ramp, self._ramp_target = 0.0, 1.0
         self.generator.set_amplitude(0.0)
         self.generator.reset()
+        self._restart_feedback()
         self._mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
 
     def step(self) -> RunnerSnapshot:
@@ -406,6 +430,8 @@ class Runner:
             q = self._stand_up_target()
         elif self._mode == RunMode.RUNNING:
             self._advance_ramp()
+            if self._feedback_on:
+                self._update_feedback()
             sample = self.generator.step()
             q = self._safe_target(sample)
             self._history.append((sample.t, sample.phase[0]))
@@ -429,6 +455,79 @@ class Runner:
             self._fall, self._mode = fall, RunMode.FALLEN
             log.warning("robot fell: %s", fall)
         return self._publish(sample, state, error=None)
+
+    # -- feedback (not in the paper) ------------------------------------------------------------
+
+    def _check_feedback(self, params: GaitParams) -> None:
+        """Refuse feedback gains when the backend measures no body orientation."""
+        if not (params.posture_feedback or params.heading_feedback):
+            return
+        latest = self._latest
+        if latest is not None and not latest.state.orientation_valid:
+            gains = [
+                name
+                for name in ("posture_gain", "posture_rate_gain", "heading_gain")
+                if getattr(params, name) > 0.0
+            ]
+            raise ParameterError(
+                f"{', '.join(gains)}: the {self.backend.name} backend reports no body "
+                "orientation (no IMU measurement), which the posture and heading feedback need; "
+                "set the feedback gains to 0"
+            )
+
+    def _restart_feedback(self) -> None:
+        """Feedback from scratch (reset, arm): gains ramp up again, heading reference unset."""
+        self._balance.reset()
+        self._feedback = None
+        self.generator.set_correction(None)
+        self._feedback_params_changed()
+
+    def _feedback_params_changed(self) -> None:
+        prepared = self.generator.prepared
+        params = prepared.params[0]
+        self._feedback_on = (
+            params.posture_feedback or params.heading_feedback or self._balance.active
+        )
+        self._stance_time = math.pi / params.omega_sw
+        trajectory = prepared.trajectory
+        self._commanded_yaw_rate = commanded_yaw_rate(
+            trajectory.stride_vectors[0], trajectory.p_idle[0], self._stance_time
+        )
+
+    def _update_feedback(self) -> None:
+        """Feed the newest measurement to the feedback; hand its correction to the generator."""
+        latest = self._latest
+        if latest is None:
+            return
+        state = latest.state
+        prepared = self.generator.prepared
+        params = prepared.params[0]
+        suspended = None
+        if not state.orientation_valid:
+            suspended = (
+                f"feedback suspended: the {self.backend.name} backend measures no orientation"
+            )
+        out = self._balance.update(
+            params,
+            Attitude.from_measurement(state.rpy, state.base_angular_velocity),
+            commanded_yaw_rate=self._commanded_yaw_rate,
+            amplitude=_mean_amplitude(self.generator.amplitude),
+            suspended=suspended,
+        )
+        if not self._balance.active:  # switched off (or suspended) and faded out
+            self.generator.set_correction(None)
+            self._feedback = None if suspended is None else out
+            self._feedback_on = params.posture_feedback or params.heading_feedback
+            return
+        self._feedback = out
+        self.generator.set_correction(
+            FootCorrection.build(
+                np.array([out.levelling]),
+                np.array([out.yaw_rate]),
+                p_idle=prepared.trajectory.p_idle,
+                stance_time=np.array([self._stance_time]),
+            )
+        )
 
     def _paused_target(self) -> np.ndarray:
         """The held pose plus the calibration jog, which moves at most JOG_SPEED."""
@@ -483,6 +582,10 @@ class Runner:
             return "body touching the ground"
         return None
 
+    def _feedback_error(self) -> str | None:
+        feedback = self._feedback
+        return None if feedback is None else feedback.suspended
+
     def _publish(
         self, sample: GaitSample | None, state: RobotState, *, error: str | None
     ) -> RunnerSnapshot:
@@ -499,7 +602,8 @@ class Runner:
             ik_failures=self._ik_failures,
             amplitude=_mean_amplitude(self.generator.amplitude),
             fall=self._fall,
-            error=error or self._command_error,
+            error=error or self._command_error or self._feedback_error(),
+            feedback=self._feedback,
         )
         self._latest = snap
         if self.on_tick is not None:

@@ -56,6 +56,9 @@ class RobotState:
     """(3,) base velocity in the world frame [m/s]."""
     base_angular_velocity: np.ndarray = field(default_factory=lambda: _vec(3))
     """(3,) base angular velocity in the world frame [rad/s]."""
+    orientation_valid: bool = True
+    """False when ``base_orientation`` and ``base_angular_velocity`` are placeholders, not
+    measurements (hardware without an IMU reading): feedback must not act on them."""
     foot_contact: np.ndarray = field(default_factory=lambda: np.zeros(NUM_LEGS, dtype=bool))
     """(4,) True where the foot touches the ground."""
     body_contact: bool = False

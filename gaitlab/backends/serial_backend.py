@@ -665,6 +665,7 @@ class SerialBackend(Backend):
         battery = None
         orientation = np.array([1.0, 0.0, 0.0, 0.0])
         angular_velocity = np.zeros(3)
+        imu = False
         if tel is None:
             q = self._q_cmd.copy()
         else:
@@ -675,11 +676,12 @@ class SerialBackend(Backend):
                 q = np.where(np.isfinite(q), q, self._q_cmd)
             battery = tel.battery_voltage
             if tel.imu_valid:
+                imu = True
                 orientation = tel.orientation_wxyz
                 angular_velocity = _rotate(orientation, tel.gyro_rad_s)
         if not self._link_ok:
             faults += ("link_lost",)
-        measured = _Measured(q, faults, battery, orientation, angular_velocity)
+        measured = _Measured(q, faults, battery, orientation, angular_velocity, imu)
         self._measured = (tel, link_ok, measured)
         return measured
 
@@ -691,6 +693,7 @@ class SerialBackend(Backend):
             base_position=np.array([0.0, 0.0, self._base_height]),
             base_orientation=m.orientation.copy(),
             base_angular_velocity=m.angular_velocity.copy(),
+            orientation_valid=m.imu,
             battery_voltage=m.battery,
             faults=m.faults,
         )
@@ -1151,6 +1154,8 @@ class _Measured:
     battery: float | None
     orientation: np.ndarray
     angular_velocity: np.ndarray
+    imu: bool
+    """The orientation and angular velocity come from a valid IMU reading."""
 
 
 @dataclass

@@ -2,7 +2,8 @@
 
 Parameters (:mod:`params`), gait patterns (:mod:`gaits`), the Hopf CPG network (:mod:`cpg`),
 the mapping function (:mod:`trajectory`), leg kinematics (:mod:`kinematics`), gait
-measurements (:mod:`analysis`) and gait quality (:mod:`metrics`).
+measurements (:mod:`analysis`), gait quality (:mod:`metrics`) and the optional posture and
+heading feedback (:mod:`feedback`, not in the paper).
 """
 
 from gaitlab.core.analysis import (
@@ -13,6 +14,7 @@ from gaitlab.core.analysis import (
     touchdown_times,
 )
 from gaitlab.core.cpg import CPGCoefficients, HopfNetwork
+from gaitlab.core.feedback import Attitude, BalanceFeedback, FootCorrection, commanded_yaw_rate
 from gaitlab.core.gaits import GAIT_LABELS, GAIT_PATTERNS, gait_offsets
 from gaitlab.core.kinematics import (
     KNEE_BACKWARD,
@@ -42,6 +44,10 @@ from gaitlab.core.params import (
 from gaitlab.core.trajectory import FootTrajectory, base_stride, stride_angles, stride_vectors
 
 __all__ = [
+    "Attitude",
+    "BalanceFeedback",
+    "FootCorrection",
+    "commanded_yaw_rate",
     "CPGCoefficients",
     "ClosedFormLegIK",
     "FootTrajectory",

@@ -7,6 +7,11 @@ and the web sliders all read it.
 Values inside :class:`GaitParams` are SI (m, rad, s). Preset files, the command line and the UI
 show a few parameters in friendlier *display units* (``direction`` in degrees). The conversion
 between the two happens only in :meth:`ParamSpec.to_display` / :meth:`ParamSpec.from_display`.
+
+The table ends with the gains of two optional feedbacks that are not in the paper (its gait is
+open loop): posture (``posture_*``, levelling from the measured roll and pitch) and heading
+(``heading_*``, yaw from the measured heading); see :mod:`gaitlab.core.feedback`. Their gains
+default to 0, so a preset without them runs the paper's open loop bit for bit.
 """
 
 from __future__ import annotations
@@ -67,6 +72,8 @@ class ParamSpec:
     """Slider step in display units (0: let the UI choose)."""
     advanced: bool = False
     """Shown in the UI's "advanced" folder (CPG internals)."""
+    feedback: bool = False
+    """A feedback gain or limit beyond the paper (the UI's "Feedback" folder)."""
 
     @property
     def shown_unit(self) -> str:
@@ -99,10 +106,9 @@ class ParamSpec:
         for _ in range(8):
             up, down = math.nextafter(up, math.inf), math.nextafter(down, -math.inf)
             candidates += [up, down]
-        for c in candidates:
-            if c / self.display_scale == si:
-                return c
-        return shown
+        exact = [c for c in candidates if c / self.display_scale == si]
+        # The shortest decimal among the exact ones: 15 deg shows as 15.0, not 14.999999999999998.
+        return min(exact, key=lambda c: len(repr(c))) if exact else shown
 
     def from_display(self, value: Any) -> Any:
         """Display value -> SI value (the only place units are converted)."""
@@ -271,6 +277,39 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
         "Height of the body origin above flat ground in the neutral stance (P_idle).",
         low=0.05, high=1.5, step=0.005,
     ),
+    # Feedback beyond the paper (whose gait is open loop); all off by default (gain 0).
+    ParamSpec(
+        "posture_gain", "float", 0.0, "", "Posture gain k_att (feedback)",
+        "Not in the paper: levels the body from the measured roll and pitch (IMU). Each foot's "
+        "height is set as if the body were turned back by this fraction of its tilt (1 levels "
+        "a static tilt fully); 0 is the paper's open loop.",
+        low=0.0, high=1.5, step=0.05, feedback=True,
+    ),
+    ParamSpec(
+        "posture_rate_gain", "float", 0.0, "s", "Posture rate gain k_rate (feedback)",
+        "Not in the paper: adds this times the measured roll and pitch rates (gyro) to the "
+        "levelling angle, which damps rocking (the bound needs it); 0 is off.",
+        low=0.0, high=0.2, step=0.005, feedback=True,
+    ),
+    ParamSpec(
+        "posture_max_angle", "float", 15.0 / _DEG, "rad", "Posture correction limit",
+        "Largest levelling angle the posture feedback applies, per axis.",
+        low=0.0, high=30.0 / _DEG, display_unit="deg", display_scale=_DEG, step=0.5,
+        feedback=True,
+    ),
+    ParamSpec(
+        "heading_gain", "float", 0.0, "1/s", "Heading gain k_yaw (feedback)",
+        "Not in the paper: holds the commanded heading (straight: the heading at the start; "
+        "turning: it integrates the commanded yaw rate) by adding this times the heading error "
+        "to the turning rate; 0 is off.",
+        low=0.0, high=20.0, step=0.1, feedback=True,
+    ),
+    ParamSpec(
+        "heading_max_rate", "float", 30.0 / _DEG, "rad/s", "Heading correction limit",
+        "Largest yaw rate the heading feedback adds.",
+        low=0.0, high=120.0 / _DEG, display_unit="deg/s", display_scale=_DEG, step=1.0,
+        feedback=True,
+    ),
 )  # fmt: skip
 
 SPEC_BY_NAME: Mapping[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
@@ -316,6 +355,16 @@ class GaitParams:
     """Turning direction d: +1 counter-clockwise (positive yaw), -1 clockwise, 0 straight."""
     body_height: float = _default("body_height")
     """Height of the body origin above the ground in the neutral stance [m]."""
+    posture_gain: float = _default("posture_gain")
+    """Posture feedback (not in the paper): levelling angle per radian of measured tilt [-]."""
+    posture_rate_gain: float = _default("posture_rate_gain")
+    """Posture feedback: levelling angle per rad/s of measured roll/pitch rate [s]."""
+    posture_max_angle: float = _default("posture_max_angle")
+    """Posture feedback: largest levelling angle, per axis [rad]."""
+    heading_gain: float = _default("heading_gain")
+    """Heading feedback (not in the paper): yaw rate added per radian of heading error [1/s]."""
+    heading_max_rate: float = _default("heading_max_rate")
+    """Heading feedback: largest yaw rate it adds [rad/s]."""
 
     def __post_init__(self) -> None:
         for spec in PARAM_SPECS:
@@ -335,6 +384,16 @@ class GaitParams:
     def to_display(self) -> dict[str, Any]:
         """All values in display units (degrees for ``direction``), keyed by parameter name."""
         return {s.name: s.to_display(getattr(self, s.name)) for s in PARAM_SPECS}
+
+    @property
+    def posture_feedback(self) -> bool:
+        """The posture feedback is on (a non-zero posture gain)."""
+        return self.posture_gain > 0.0 or self.posture_rate_gain > 0.0
+
+    @property
+    def heading_feedback(self) -> bool:
+        """The heading feedback is on (a non-zero heading gain)."""
+        return self.heading_gain > 0.0
 
     @property
     def duty_factor(self) -> float:

@@ -8,6 +8,11 @@ Parameter changes are atomic: :meth:`GaitGenerator.set_params` validates and pre
 everything first and swaps it in only when all of it succeeded, so a bad value changes nothing.
 They never reset the oscillators: a gait switch or a frequency change continues smoothly from the
 current state.
+
+Feedback (not in the paper) enters between the mapping function and the IK: a caller that
+measures the body (the runner) hands a :class:`~gaitlab.core.feedback.FootCorrection` to
+:meth:`GaitGenerator.set_correction` before a tick. Without one the generator is the paper's open
+loop, bit for bit.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gaitlab.core.cpg import CPGCoefficients, HopfNetwork
+from gaitlab.core.feedback import FootCorrection
 from gaitlab.core.gaits import gait_offsets
 from gaitlab.core.legs import NUM_LEGS
 from gaitlab.core.params import GaitParams
@@ -119,6 +125,7 @@ class GaitGenerator:
         self._network = self._initial_network(initial, seed)
         self._q: np.ndarray | None = None
         self._amplitude: np.ndarray | float = 1.0
+        self._correction: FootCorrection | None = None
 
     # -- parameters -------------------------------------------------------------------------
 
@@ -224,6 +231,29 @@ class GaitGenerator:
         self._amplitude = value.reshape(-1, 1).copy()
 
     @property
+    def correction(self) -> FootCorrection | None:
+        """The feedback correction applied to the foot targets (:meth:`set_correction`)."""
+        return self._correction
+
+    def set_correction(self, correction: FootCorrection | None) -> None:
+        """Correct the foot targets of the following ticks by ``correction`` (posture and
+        heading feedback, built by the caller from what it measured), or None for the open loop.
+
+        The correction stays in force until replaced; :meth:`reset` keeps it, as it keeps the
+        amplitude.
+
+        Raises:
+            ParameterError: a correction for another number of robots.
+        """
+        if correction is not None and (
+            not isinstance(correction, FootCorrection) or correction.num_robots != self.num_robots
+        ):
+            raise ParameterError(
+                f"correction: expected a FootCorrection for {self.num_robots} robot(s) or None"
+            )
+        self._correction = correction
+
+    @property
     def t(self) -> float:
         """Generator time [s]."""
         return self._t
@@ -249,6 +279,8 @@ class GaitGenerator:
 
     def _solve(self, phase: np.ndarray, coeffs: PreparedParams) -> GaitSample:
         feet = coeffs.trajectory.feet(phase, self._amplitude)
+        if self._correction is not None:
+            feet = self._correction.apply(feet, phase, self._amplitude)
         ik = self.model.ik.solve(feet, q_seed=self._q)
         self._q = ik.q
         return GaitSample(

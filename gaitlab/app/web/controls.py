@@ -44,13 +44,18 @@ class ParamPanel:
         self._on_change = on_change
         self._showing = threading.local()
         self.handles: dict[str, Any] = {}
-        basic = [s for s in PARAM_SPECS if not s.advanced and s.kind != "offsets"]
-        advanced = [s for s in PARAM_SPECS if s.advanced and s.kind != "offsets"]
-        for spec in basic:
-            self._add(gui, spec, params)
-        with gui.add_folder("Advanced (CPG)", expand_by_default=False):
-            for spec in advanced:
+        shown = [s for s in PARAM_SPECS if s.kind != "offsets"]
+        for spec in shown:
+            if not (spec.advanced or spec.feedback):
                 self._add(gui, spec, params)
+        with gui.add_folder("Feedback (not in the paper)", expand_by_default=False):
+            for spec in shown:
+                if spec.feedback:
+                    self._add(gui, spec, params)
+        with gui.add_folder("Advanced (CPG)", expand_by_default=False):
+            for spec in shown:
+                if spec.advanced:
+                    self._add(gui, spec, params)
 
     def _add(self, gui: viser.GuiApi, spec: ParamSpec, params: GaitParams) -> None:
         value = getattr(params, spec.name)
