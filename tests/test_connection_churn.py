@@ -46,6 +46,8 @@ def visit(app) -> None:
         for _ in range(5):  # read what the server sends meanwhile
             ws.recv(timeout=5)
     assert wait_for(lambda: not app.server.get_clients())
+    # The render thread forgets a departed browser within one frame period.
+    assert wait_for(lambda: not app._followed)
 
 
 def sizes(app) -> dict[str, int]:
@@ -86,3 +88,23 @@ def test_no_rendering_while_nobody_watches(app):
     assert app.frames == frames
     visit(app)
     assert app.frames > frames
+
+
+def test_viser_message_events_are_never_set_from_a_foreign_thread(app):
+    """viser set its buffers' asyncio.Event from any thread, which iterated the event's waiters
+    while the event loop changed them ("deque mutated during iteration" in a soak). The set()
+    off the loop thread must not touch the waiters; the loop's own wake-up still delivers."""
+
+    class Exploding(list):
+        def __iter__(self):
+            raise AssertionError("waiters iterated off the event loop's thread")
+
+    buffer = app.server._websock_server._broadcast_buffer
+    event = buffer.message_event
+    waiters = event._waiters
+    event._waiters = Exploding(waiters)
+    try:
+        event.set()  # from this (foreign) thread: a no-op
+    finally:
+        event._waiters = waiters
+    visit(app)  # and messages still flow: a browser visit gets its frames

@@ -598,7 +598,10 @@ class GaitlabApp:
             deadline += period
             # Nobody watching: no scene updates (they cost a quarter of a core); a browser
             # that connects gets the current scene from viser's replay, then live frames.
-            if not self._render_paused.is_set() and self.server.get_clients():
+            watched = bool(self.server.get_clients())
+            if not watched:
+                self._followed.clear()  # a frame may have re-added a browser that just left
+            if not self._render_paused.is_set() and watched:
                 c0 = time.thread_time()
                 try:
                     self._render_frame()

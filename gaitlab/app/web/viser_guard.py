@@ -18,10 +18,19 @@ never silently unguarded):
    that a vetoed or failing message changes nothing, logs one line and tells that browser why.
    Uploads larger than the limit are refused from their first message (viser would otherwise
    buffer all of the file before anyone could look at it).
+3. **Message events** (:func:`install`). viser's message buffer wakes its sender with
+   ``asyncio.Event.set()`` called from whatever thread queued the message (the render thread,
+   a callback's pool thread), as well as through ``call_soon_threadsafe``. ``Event.set`` is not
+   thread-safe: it iterates the event's waiters while the event loop adds and removes them,
+   which raised "RuntimeError: deque mutated during iteration" from gaitlab's render thread
+   during page loads (seen in a 5-minute soak). The buffers' events are replaced by one that
+   ignores ``set()`` off the event loop's thread; the ``call_soon_threadsafe`` wake-up viser
+   schedules right after (or at the end of an atomic block) still wakes the sender.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import errno
 import inspect
@@ -34,6 +43,7 @@ from collections.abc import Callable
 from typing import Any
 
 import viser
+import viser.infra._async_message_buffer as _viser_buffer
 import viser.infra._infra as _viser_infra
 from viser import _messages as viser_messages
 from websockets.datastructures import Headers
@@ -163,13 +173,52 @@ class _Namespace(types.SimpleNamespace):
         return getattr(object.__getattribute__(self, "_real"), name)
 
 
+class _LoopThreadEvent(asyncio.Event):
+    """An ``asyncio.Event`` whose ``set()`` acts only on its event loop's thread."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        super().__init__()
+        self._owner = loop
+
+    def set(self) -> None:
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is self._owner:
+            super().set()
+        # Elsewhere: do nothing here; viser also schedules set() with call_soon_threadsafe.
+
+
+def _patch_message_buffers() -> None:
+    buffer_class = _viser_buffer.AsyncMessageBuffer
+    if getattr(buffer_class, "_gaitlab_patched", False):
+        return
+    source = inspect.getsource(buffer_class.push)
+    if "call_soon_threadsafe(self.message_event.set)" not in source:
+        raise GaitlabError(
+            f"viser {viser.__version__} wakes its message buffers in a way gaitlab does not "
+            "know; install viser 1.1 (pip install 'viser>=1.1,<1.2')"
+        )
+    original_init = buffer_class.__init__
+
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        original_init(self, *args, **kwargs)
+        self.message_event = _LoopThreadEvent(self.event_loop)
+
+    buffer_class.__init__ = __init__
+    buffer_class._gaitlab_patched = True
+
+
 def install() -> None:
-    """Put the request check into viser's server start (idempotent).
+    """Put the request check into viser's server start and make its message events safe to
+    set from other threads (idempotent).
 
     Raises:
         GaitlabError: this viser does not start its server the way 1.1 does, so the page could
             not be protected.
     """
+    _patch_message_buffers()
     real = getattr(_viser_infra, "websockets", None)
     if isinstance(real, _Namespace):
         return
