@@ -177,7 +177,7 @@ def run_bench(
     model: RobotModel,
     *,
     quick: bool = False,
-    sections: tuple[str, ...] = ("generator", "sim", "ui", "serial"),
+    sections: tuple[str, ...] = ("generator", "sim", "ui", "serial", "tune"),
 ) -> dict[str, float | int | str]:
     """All benchmark figures (``sections`` picks a subset)."""
     figures: dict[str, float | int | str] = {}
@@ -189,6 +189,10 @@ def run_bench(
         from gaitlab.backends.serial_bench import bench_serial
 
         figures.update(bench_serial(quick))
+    if "tune" in sections:
+        from gaitlab.tune import bench_tune
+
+        figures.update(bench_tune(model, quick=quick))
     if "ui" in sections:
         figures.update(bench_ui(model, quick=quick))
         niced = bench_ui(model, quick=quick, nice_browser=True)

@@ -17,6 +17,7 @@ from gaitlab.app.serial_cli import SERIAL_COMMANDS, add_serial_commands
 from gaitlab.app.serve import add_serve_arguments
 from gaitlab.core.params import PARAM_SPECS, GaitParams, parse_assignment
 from gaitlab.errors import GaitlabError
+from gaitlab.tune.cli import add_tune_command, cmd_tune
 
 __all__ = ["build_parser", "main", "run_command"]
 
@@ -107,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--only",
         action="append",
-        choices=["generator", "sim", "ui", "serial"],
+        choices=["generator", "sim", "ui", "serial", "tune"],
         help="run only these sections (repeatable; default all)",
     )
 
@@ -119,9 +120,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     experiment.add_argument(
         "name",
-        choices=["gaits", "frequency", "stride", "transition", "turning", "sidewalk", "all"],
+        choices=[
+            "gaits",
+            "frequency",
+            "stride",
+            "transition",
+            "turning",
+            "sidewalk",
+            "heading",
+            "all",
+        ],
         help="gaits: 5 s per gait; frequency: omega_sw 4pi->6pi; stride: S_L 0.03->0.08 m; "
-        "transition: walk->trot; turning: four turns in 15 s; sidewalk: 90 and 45 deg; all",
+        "transition: walk->trot; turning: four turns in 15 s; sidewalk: 90 and 45 deg; "
+        "heading: 20 s straight walk, trot and fast trot, heading drift; all",
     )
     experiment.add_argument("--out", type=Path, required=True, metavar="DIR", help="output dir")
     experiment.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
@@ -133,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="start the oscillators from random states with this seed (default: on the pattern)",
+    )
+    experiment.add_argument(
+        "--balance",
+        choices=["on", "off"],
+        default="off",
+        help="on: run with the posture and heading feedback (not in the paper) at the gains "
+        "tuned for the A1, recorded in metrics.json; off (default): the paper's open loop",
     )
 
     soak = sub.add_parser(
@@ -150,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     add_serial_commands(sub)
+    add_tune_command(sub)
 
     presets = sub.add_parser("presets", help="list the available presets")
     presets.add_argument("--show", metavar="NAME", help="print one preset's file")
@@ -194,7 +213,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from gaitlab.app.bench import run_bench
     from gaitlab.robot.catalog import load_robot
 
-    sections = tuple(args.only) if args.only else ("generator", "sim", "serial", "ui")
+    sections = tuple(args.only) if args.only else ("generator", "sim", "serial", "tune", "ui")
     print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick, sections=sections)))
     return 0
 
@@ -214,7 +233,13 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
     info = {"name": "pybullet", "ground_friction": friction, "dt": 1.0 / 300.0}
     doc = run_experiment(
-        args.name, model, args.out, backend_factory=backend, backend_info=info, seed=args.seed
+        args.name,
+        model,
+        args.out,
+        backend_factory=backend,
+        backend_info=info,
+        seed=args.seed,
+        balance=args.balance == "on",
     )
     print(summarize(args.name, doc))
     print(f"wrote {args.out / 'metrics.json'}")
@@ -256,6 +281,7 @@ _COMMANDS = {
     "experiment": _cmd_experiment,
     "presets": _cmd_presets,
     "soak": _cmd_soak,
+    "tune": cmd_tune,
     **SERIAL_COMMANDS,
 }
 
