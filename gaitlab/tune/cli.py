@@ -55,7 +55,7 @@ def add_tune_command(subparsers: Any) -> argparse.ArgumentParser:
         help="search gait parameters that maximise speed, tracking, efficiency or stability",
         description="Tune gait parameters in PyBullet with Optuna (TPE, CMA-ES; NSGA-II for "
         "several objectives): each trial runs --seeds episodes (random oscillator starts, "
-        "ground friction +-20 %%) on --workers local processes or a Ray cluster.",
+        "ground friction +-20 percent) on --workers local processes or a Ray cluster.",
         epilog=_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
