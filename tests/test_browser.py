@@ -66,17 +66,22 @@ def open_tab(page, name):
 
 
 def test_page_loads_and_the_robot_is_rendered(app, page, tmp_path):
-    frames = app.frames
-    wait_for(lambda: app.frames > frames + 30, what="rendered frames")
-    time.sleep(1.0)  # let the software renderer draw the posed robot
-    app.pause_rendering()
-    shot = Path(os.environ.get("GAITLAB_SHOT_DIR", tmp_path)) / "page.png"
-    page.screenshot(path=str(shot))
     from PIL import Image
 
-    pixels = np.asarray(Image.open(shot).convert("RGB"), dtype=int)
-    scene = pixels[:, :850]  # left of the control panel
-    dark = (scene.max(axis=-1) < 90).mean()  # the A1's dark body and legs (grid lines are lighter)
+    frames = app.frames
+    wait_for(lambda: app.frames > frames + 30, what="rendered frames")
+    shot = Path(os.environ.get("GAITLAB_SHOT_DIR", tmp_path)) / "page.png"
+    # Software WebGL on a loaded machine can take many seconds to draw the meshes: poll.
+    deadline = time.monotonic() + 60.0
+    while True:
+        page.screenshot(path=str(shot))
+        pixels = np.asarray(Image.open(shot).convert("RGB"), dtype=int)
+        scene = pixels[:, :850]  # left of the control panel
+        dark = (scene.max(axis=-1) < 90).mean()  # the A1's dark body and legs (grid is lighter)
+        if dark > 0.002 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    app.pause_rendering()
     assert dark > 0.002, f"only {dark:.4%} dark pixels: robot not drawn?"
     assert (np.abs(np.diff(scene, axis=1)).sum(axis=-1) > 30).mean() > 0.01  # not a blank page
 

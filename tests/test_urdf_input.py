@@ -54,7 +54,11 @@ def test_reversed_limits_load_as_unlimited_with_one_warning(
     says so once, naming the file and every such joint."""
     text = synthetic().replace('lower="-2.7" upper="-0.9"', 'lower="2.618" upper="-2.618"')
     path = write(tmp_path, text)
-    with caplog.at_level(logging.WARNING):
+    logger = logging.getLogger("gaitlab.robot.model")
+    # A library's logging.config call earlier in the process (disable_existing_loggers) may
+    # have disabled this logger; the warning itself is what is tested here.
+    logger.disabled = False
+    with caplog.at_level(logging.WARNING, logger=logger.name):
         model = RobotModel.from_urdf(path)
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(warnings) == 1

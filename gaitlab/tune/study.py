@@ -171,12 +171,30 @@ def _optuna() -> Any:
     return optuna
 
 
+@contextlib.contextmanager
+def _root_logger_not_bare() -> Iterator[None]:
+    """Optuna's schema migration runs alembic's env.py, which calls ``logging.config.fileConfig``
+    when the root logger has no handler; that disables every logger that exists (gaitlab's
+    warnings would vanish for the rest of the process). A NullHandler meanwhile prevents it."""
+    root = logging.getLogger()
+    guard = logging.NullHandler()
+    bare = not root.handlers
+    if bare:
+        root.addHandler(guard)
+    try:
+        yield
+    finally:
+        if bare:
+            root.removeHandler(guard)
+
+
 def _storage(path: Path) -> Any:
     optuna = _optuna()
     try:
-        return optuna.storages.RDBStorage(
-            f"sqlite:///{path}", engine_kwargs={"connect_args": {"timeout": 60}}
-        )
+        with _root_logger_not_bare():
+            return optuna.storages.RDBStorage(
+                f"sqlite:///{path}", engine_kwargs={"connect_args": {"timeout": 60}}
+            )
     except Exception as exc:  # sqlalchemy's errors for a file that is not a study
         raise TuneError(f"{path}: not a readable study file ({type(exc).__name__})") from None
 
