@@ -15,7 +15,7 @@ from pathlib import Path
 from gaitlab import __version__
 from gaitlab.app.serial_cli import SERIAL_COMMANDS, add_serial_commands
 from gaitlab.app.serve import add_serve_arguments
-from gaitlab.core.params import PARAM_SPECS, GaitParams, parse_assignment
+from gaitlab.core.params import PARAM_SPECS, GaitParams, apply_assignments
 from gaitlab.errors import GaitlabError
 from gaitlab.tune.cli import add_tune_command, cmd_tune
 
@@ -178,11 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _resolve_params(preset: str, overrides: Sequence[str]) -> GaitParams:
     from gaitlab.robot.presets import PresetLibrary
 
-    params = PresetLibrary().resolve(preset).params
-    changes = dict(parse_assignment(text) for text in overrides)
-    if "phase_offsets" in changes and "gait" not in changes:
-        changes["gait"] = "custom"
-    return params.replace(**changes)
+    return apply_assignments(PresetLibrary().resolve(preset).params, overrides)
 
 
 def _cmd_trace(args: argparse.Namespace) -> int:

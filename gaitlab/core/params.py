@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -31,6 +31,7 @@ __all__ = [
     "GaitParams",
     "ParamSpec",
     "params_from_display",
+    "apply_assignments",
     "parse_assignment",
 ]
 
@@ -471,3 +472,16 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     if spec is None:
         raise ParameterError(_unknown_message(name))
     return name, spec.parse_text(raw)
+
+
+def apply_assignments(params: GaitParams, texts: Iterable[str]) -> GaitParams:
+    """``params`` with ``NAME=VALUE`` overrides (``--set``) applied; giving ``phase_offsets``
+    without ``gait`` selects ``gait=custom``.
+
+    Raises:
+        ParameterError: a malformed assignment or an invalid value; nothing changes.
+    """
+    changes = dict(parse_assignment(text) for text in texts)
+    if "phase_offsets" in changes and "gait" not in changes:
+        changes["gait"] = "custom"
+    return params.replace(**changes)

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from gaitlab.core.params import GaitParams, parse_assignment
+from gaitlab.core.params import apply_assignments
 from gaitlab.tune.errors import TuneError
 from gaitlab.tune.objectives import OBJECTIVES
 from gaitlab.tune.space import DEFAULT_SPACE
@@ -118,10 +118,7 @@ def _start_preset(name_or_path: str, overrides: Sequence[str]) -> Preset:
     from gaitlab.robot.presets import Preset, PresetLibrary
 
     preset = PresetLibrary().resolve(name_or_path)
-    changes = dict(parse_assignment(text) for text in overrides)
-    if "phase_offsets" in changes and "gait" not in changes:
-        changes["gait"] = "custom"
-    params: GaitParams = preset.params.replace(**changes)
+    params = apply_assignments(preset.params, overrides)
     return Preset(preset.name, params, preset.description, preset.source)
 
 
