@@ -366,3 +366,90 @@ def test_joint_missing_in_the_urdf_is_reported(a1: RobotModel, tmp_path):
     model = dataclasses.replace(a1, urdf_path=renamed)
     with pytest.raises(BackendError, match="no joint.*FR_hip_joint"):
         PyBulletBackend(model)
+
+
+# ------------------------------------------------------------- joint power and foot velocity
+
+
+def test_joint_velocities_are_the_derivatives_of_the_angles(sim: PyBulletBackend, a1: RobotModel):
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    generator = GaitGenerator(a1, GaitParams())
+    states = [sim.step(generator.step().q[0]) for _ in range(ticks(1.0))]
+    angles = np.array([s.q for s in states])
+    rates = np.array([s.joint_velocity for s in states])
+    assert np.abs(rates).max() > 1.0  # the legs do swing
+    np.testing.assert_allclose(np.diff(angles, axis=0) / DT, rates[1:], atol=1e-3)
+    torques = np.array([s.joint_torque for s in states])
+    assert (np.abs(torques) <= a1.effort_limits + 1e-9).all()
+    assert np.abs(torques).max() > 1.0
+
+
+def test_standing_still_carries_the_weight_without_power_or_slip(
+    sim: PyBulletBackend, a1: RobotModel
+):
+    q = stance(a1, STAND_HEIGHT)
+    sim.reset(q, base_height=STAND_HEIGHT)
+    state = hold(sim, q, 1.0)[-1]
+    assert np.abs(state.foot_velocity).max() < 5e-3
+    assert np.abs(state.joint_power).sum() < 0.5  # [W]: holding a pose does no work
+    # The knees hold the body up: their torques carry a good share of m g times a lever arm.
+    assert np.abs(state.joint_torque[:, 2]).min() > 1.0
+
+
+def test_foot_velocity_is_that_of_the_foot_point(a1: RobotModel):
+    """With a point foot (radius 0) the reported velocity is the time derivative of the foot
+    position along the measured motion: the model's forward kinematics moved by the measured
+    joint rates and base velocities for an instant (an exact check, unlike finite differences
+    over a 3 ms step with impacts)."""
+    point_feet = dataclasses.replace(a1, foot_radius=np.zeros(4))
+    backend = PyBulletBackend(point_feet)
+    try:
+        q = stance(a1, STAND_HEIGHT)
+        backend.reset(q, base_height=STAND_HEIGHT)
+        generator = GaitGenerator(a1, GaitParams())
+        states = [backend.step(generator.step().q[0]) for _ in range(ticks(0.6))]
+    finally:
+        backend.close()
+    eps = 1e-6
+    for s in states[::10]:
+        omega = np.concatenate([[0.0], s.base_angular_velocity])
+        turned = s.base_orientation + 0.5 * eps * quat_multiply(omega, s.base_orientation)
+        turned /= np.linalg.norm(turned)
+        before = backend._feet_in_world(s.q, s.base_position, tuple(s.base_orientation))
+        after = backend._feet_in_world(
+            s.q + eps * s.joint_velocity,
+            s.base_position + eps * s.base_linear_velocity,
+            tuple(turned),
+        )
+        np.testing.assert_allclose((after - before) / eps, s.foot_velocity, atol=1e-4)
+    assert max(np.abs(s.foot_velocity).max() for s in states) > 0.3  # swing feet move
+
+
+def test_feet_slip_on_ice_not_on_ground(a1: RobotModel):
+    """foot_slip is the contact feet's speed: small on normal ground, large on a slick one."""
+    from gaitlab.app.quality import QualityRecorder
+    from gaitlab.app.runner import Runner
+
+    slip = {}
+    for mu in (1.0, 0.05):
+        backend = PyBulletBackend(a1, ground_friction=mu)
+        try:
+            runner = Runner(GaitGenerator(a1, GaitParams()), backend, stand_up_time=0.3)
+            runner.run_for(1.2)
+            recorder = QualityRecorder(CONTROL_RATE, seconds=1.5, mass=a1.mass)
+            for _ in range(ticks(1.5)):
+                recorder.add(runner.step())
+            metrics = recorder.measure()
+        finally:
+            backend.close()
+        assert metrics is not None and metrics.foot_slip is not None
+        slip[mu] = metrics.foot_slip
+        if mu == 1.0:
+            assert 0.1 < metrics.cost_of_transport < 3.0
+    assert slip[1.0] < 0.05
+    assert slip[0.05] > 3 * slip[1.0]
+
+
+def test_model_mass_is_the_urdf_total(a1: RobotModel):
+    assert a1.mass == pytest.approx(12.458, abs=1e-3)  # pybullet_data a1.urdf: sum of links

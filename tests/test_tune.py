@@ -278,7 +278,6 @@ BAD_INPUTS = [
     (["--objective", "speed", "--seconds", "0.5"], "--seconds"),
     (["--objective", "stability", "--target-speed", "-1"], "--target-speed"),
     (["--objective", "speed,stability", "--sampler", "cmaes"], "one objective"),
-    (["--objective", "efficiency"], "efficiency needs joint power, which backend sim"),
 ]
 
 

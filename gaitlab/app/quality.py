@@ -49,6 +49,10 @@ class QualityRecorder:
         self._phase = np.zeros((n, 4))
         self._amp = np.zeros(n)
         self._contact = np.zeros((n, 4), dtype=bool) if has_contacts else None
+        self._foot_velocity = np.zeros((n, 4, 3))
+        self._joint_power = np.zeros((n, 12))
+        self._has_foot_velocity = np.zeros(n, dtype=bool)
+        self._has_power = np.zeros(n, dtype=bool)
         self._mass = mass
         self._count = 0
         self._head = 0
@@ -84,6 +88,13 @@ class QualityRecorder:
         self._amp[k] = snap.amplitude
         if self._contact is not None:
             self._contact[k] = state.foot_contact
+        self._has_foot_velocity[k] = state.foot_velocity is not None
+        if state.foot_velocity is not None:
+            self._foot_velocity[k] = state.foot_velocity
+        power = state.joint_power
+        self._has_power[k] = power is not None
+        if power is not None:
+            self._joint_power[k] = power
         self._head = (k + 1) % self._n
         self._count = min(self._count + 1, self._n)
 
@@ -98,6 +109,9 @@ class QualityRecorder:
             return None
         order = (np.arange(self._count) + (self._head - self._count)) % self._n
         contact = None if self._contact is None else self._contact[order]
+        # A quantity is measured over the window only if every sample carries it.
+        foot_velocity = self._foot_velocity[order] if self._has_foot_velocity[order].all() else None
+        power = self._joint_power[order] if self._has_power[order].all() else None
         return MotionWindow(
             t=self._t[order],
             base_position=self._pos[order],
@@ -106,6 +120,8 @@ class QualityRecorder:
             amplitude=self._amp[order],
             params=self._params,
             foot_contact=contact,
+            foot_velocity=foot_velocity,
+            joint_power=power,
             mass=self._mass,
             fell=self._fell,
         )

@@ -63,6 +63,13 @@ class RobotState:
     """(4,) True where the foot touches the ground."""
     body_contact: bool = False
     """True if a link other than a foot (the body, a thigh, ...) touches the ground."""
+    joint_velocity: np.ndarray | None = None
+    """(4, 3) measured joint velocities [rad/s], or None where the backend cannot measure them."""
+    joint_torque: np.ndarray | None = None
+    """(4, 3) joint torques the motors applied [N m], or None where not measured."""
+    foot_velocity: np.ndarray | None = None
+    """(4, 3) velocity of each foot's lowest point (where it touches the ground) in the world
+    frame [m/s], or None where not measured. Zero horizontal speed in contact means no slip."""
     battery_voltage: float | None = None
     """Battery voltage [V] where the hardware reports it."""
     faults: tuple[str, ...] = ()
@@ -72,6 +79,13 @@ class RobotState:
     def rpy(self) -> np.ndarray:
         """(3,) roll, pitch, yaw of the base [rad]."""
         return quat_to_rpy(self.base_orientation)
+
+    @property
+    def joint_power(self) -> np.ndarray | None:
+        """(12,) mechanical power tau * qdot per joint [W], or None if either is not measured."""
+        if self.joint_torque is None or self.joint_velocity is None:
+            return None
+        return (self.joint_torque * self.joint_velocity).ravel()
 
 
 @dataclass(frozen=True)

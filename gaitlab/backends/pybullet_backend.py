@@ -106,6 +106,14 @@ _CONTACT_NORMAL_FORCE = 9  # index of normalForce in a getContactPoints() tuple
 _JOINT_NAME = 1  # index of jointName in a getJointInfo() tuple
 _JOINT_TYPE = 2  # index of jointType in a getJointInfo() tuple
 _LINK_NAME = 12  # index of linkName in a getJointInfo() tuple
+_JOINT_POSITION = 0  # index of jointPosition in a getJointStates() tuple
+_JOINT_VELOCITY = 1  # index of jointVelocity in a getJointStates() tuple
+_JOINT_MOTOR_TORQUE = 3  # index of appliedJointMotorTorque in a getJointStates() tuple
+_LINK_COM_POSITION = 0  # index of linkWorldPosition (centre of mass) in a getLinkStates() tuple
+_LINK_FRAME_POSITION = 4  # index of worldLinkFramePosition in a getLinkStates() tuple
+_LINK_FRAME_ORIENTATION = 5  # index of worldLinkFrameOrientation (x, y, z, w)
+_LINK_LINEAR_VELOCITY = 6  # index of worldLinkLinearVelocity (centre of mass)
+_LINK_ANGULAR_VELOCITY = 7  # index of worldLinkAngularVelocity
 _INERTIAL_POSITION = 3  # index of the local inertial position in a getDynamicsInfo() tuple
 _INERTIAL_ORIENTATION = 4  # index of the local inertial orientation in a getDynamicsInfo() tuple
 
@@ -487,6 +495,17 @@ class PyBulletBackend(Backend):
         self._get_contacts = bind(
             pb.getContactPoints, bodyA=robot, bodyB=self._plane, physicsClientId=cid
         )
+        # Feet: the knee's child link carries the foot point (model.chains.foot_offset).
+        self._get_shank_states = bind(
+            pb.getLinkStates,
+            robot,
+            self._joint_indices[JOINTS_PER_LEG - 1 :: JOINTS_PER_LEG],
+            computeLinkVelocity=1,
+            computeForwardKinematics=1,
+            physicsClientId=cid,
+        )
+        self._foot_offset = np.asarray(model.chains.foot_offset, dtype=float)
+        self._foot_drop = np.outer(np.asarray(model.foot_radius, dtype=float), (0.0, 0.0, 1.0))
 
     # ------------------------------------------------------------------ public API
 
@@ -627,9 +646,11 @@ class PyBulletBackend(Backend):
         rx, ry, rz = (a - b for a, b in zip(position, com_position, strict=True))
         velocity = (vx + wy * rz - wz * ry, vy + wz * rx - wx * rz, vz + wx * ry - wy * rx)
 
-        q = np.array([joint[0] for joint in self._get_joint_states()]).reshape(
-            NUM_LEGS, JOINTS_PER_LEG
-        )
+        joints = self._get_joint_states()
+        shape = (NUM_LEGS, JOINTS_PER_LEG)
+        q = np.array([joint[_JOINT_POSITION] for joint in joints]).reshape(shape)
+        qd = np.array([joint[_JOINT_VELOCITY] for joint in joints]).reshape(shape)
+        tau = np.array([joint[_JOINT_MOTOR_TORQUE] for joint in joints]).reshape(shape)
 
         x, y, z, w = orientation
         foot_contact = np.zeros(NUM_LEGS, dtype=bool)
@@ -663,4 +684,30 @@ class PyBulletBackend(Backend):
             base_angular_velocity=np.array((wx, wy, wz)),
             foot_contact=foot_contact,
             body_contact=body_contact,
+            joint_velocity=qd,
+            joint_torque=tau,
+            foot_velocity=self._foot_velocities(),
         )
+
+    def _foot_velocities(self) -> np.ndarray:
+        """(4, 3) world velocity of each foot's lowest point [m/s] (the contact point).
+
+        The shank is a rigid body: v = v_com + omega x (p - p_com), with p the foot centre
+        (shank frame + foot_offset) lowered by the foot radius along world z. A rolling foot
+        then shows no slip even though its centre moves.
+        """
+        states = self._get_shank_states()
+        com = np.array([s[_LINK_COM_POSITION] for s in states])
+        frame = np.array([s[_LINK_FRAME_POSITION] for s in states])
+        v_com = np.array([s[_LINK_LINEAR_VELOCITY] for s in states])
+        omega = np.array([s[_LINK_ANGULAR_VELOCITY] for s in states])
+        x, y, z, w = np.array([s[_LINK_FRAME_ORIENTATION] for s in states]).T
+        f = self._foot_offset
+        # R(q) f for each leg's unit quaternion, written out (no per-leg matrices).
+        uv = np.stack(
+            [y * f[:, 2] - z * f[:, 1], z * f[:, 0] - x * f[:, 2], x * f[:, 1] - y * f[:, 0]], 1
+        )
+        qv = np.stack([x, y, z], 1)
+        rotated = f + 2.0 * (w[:, None] * uv + np.cross(qv, uv))
+        point = frame + rotated - self._foot_drop
+        return v_com + np.cross(omega, point - com)

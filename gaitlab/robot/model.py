@@ -130,6 +130,9 @@ class RobotModel:
     urdf_path: Path | None = None
     """The URDF file the model was read from."""
 
+    mass: float | None = None
+    """Total mass of the URDF's links [kg] (None when no link has an inertial mass)."""
+
     ik: LegIKSolver = field(init=False, repr=False)
     """Leg IK solver: closed form for the standard layout, numeric otherwise."""
 
@@ -267,6 +270,7 @@ class RobotModel:
             body_link=root,
             urdf_leg_names=_urdf_leg_names(legs),
             urdf_path=path,
+            mass=_total_mass(urdf),
         )
 
     # --------------------------------------------------------------- geometry
@@ -565,6 +569,17 @@ _LINK_NUMBERS = (
     ("visual/geometry/mesh", "scale", 3),
     ("collision/geometry/mesh", "scale", 3),
 )
+
+
+def _total_mass(urdf: yourdfpy.URDF) -> float | None:
+    """Sum of the links' inertial masses [kg], or None if the URDF gives none."""
+    masses = [
+        float(link.inertial.mass)
+        for link in urdf.robot.links
+        if link.inertial is not None and link.inertial.mass is not None
+    ]
+    total = sum(masses)
+    return total if masses and math.isfinite(total) and total > 0 else None
 
 
 def _xml_problem(root: ET.Element) -> str | None:

@@ -177,7 +177,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
 def cmd_tune(args: argparse.Namespace) -> int:
     """Run ``gaitlab tune``."""
     from gaitlab.tune.progress import Progress, format_duration
-    from gaitlab.tune.study import check_measurable, check_resumable, run_study
+    from gaitlab.tune.study import check_resumable, run_study
 
     config = config_from_args(args)
     if args.ray is not None:
@@ -185,7 +185,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
         check_ray()
     resuming = check_resumable(args.out, config)
-    check_measurable(config)
 
     if args.ray is not None:
         from gaitlab.tune.ray_backend import RayExecutor

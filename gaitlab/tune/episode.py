@@ -168,7 +168,9 @@ def run_episode(
             generator.step()
         runner.run_for(STAND_UP_TIME)
         rate = 1.0 / backend.dt
-        recorder = QualityRecorder(rate, seconds=seconds, has_contacts=backend.has_physics)
+        recorder = QualityRecorder(
+            rate, seconds=seconds, has_contacts=backend.has_physics, mass=model.mass
+        )
         for tick in range(round(seconds * rate)):
             if should_stop is not None and tick % STOP_CHECK_TICKS == 0 and should_stop():
                 raise _Stopped

@@ -143,9 +143,6 @@ OBJECTIVES: dict[str, Objective] = {
 }
 """The objectives by name."""
 
-NEEDS_JOINT_POWER = frozenset({"efficiency"})
-"""Objectives that need joint power (the cost of transport)."""
-
 
 def parse_objectives(text: str) -> tuple[Objective, ...]:
     """``speed`` or ``speed,efficiency`` -> the objectives, in the order given.

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import signal
 import threading
 import time
@@ -40,7 +39,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gaitlab.core.params import GaitParams
-from gaitlab.errors import GaitlabError
 from gaitlab.robot.presets import Preset
 from gaitlab.tune.episode import (
     EpisodeCondition,
@@ -463,39 +461,3 @@ def run_study(
     if baseline is None:  # Ctrl-C before the baseline finished
         baseline = TrialOutcome(None, None, {}, "interrupted")
     return TuneResult(study, baseline, best, new_trials, loop_seconds, interrupted)
-
-
-def check_measurable(config: TuneConfig) -> None:
-    """Refuse objectives the backend cannot measure, before anything is written: a short
-    episode of the starting preset is run here and its metrics looked at.
-
-    Raises:
-        TuneError: "efficiency needs joint power, which backend X does not measure".
-    """
-    from gaitlab.tune.episode import MIN_EPISODE_SECONDS, BackendCache
-    from gaitlab.tune.objectives import NEEDS_JOINT_POWER
-
-    needs = [o.name for o in config.objectives if o.name in NEEDS_JOINT_POWER]
-    if not needs:
-        return
-    cache = BackendCache()
-    runner_log = logging.getLogger("gaitlab")
-    level = runner_log.level
-    runner_log.setLevel(logging.ERROR)  # a fall in the probe is no news
-    try:
-        job = EpisodeJob(
-            config.robot, config.start.params, MIN_EPISODE_SECONDS + 0.1, config.conditions[0]
-        )
-        result = cache.run(job)
-    except GaitlabError as exc:
-        raise TuneError(f"--objective {needs[0]}: cannot check the backend ({exc})") from None
-    finally:
-        runner_log.setLevel(level)
-        cache.close()
-    if result.metrics is None or result.metrics.cost_of_transport is None:
-        raise TuneError(
-            f"{needs[0]} needs joint power, which backend {result.backend or 'sim'} (PyBullet) "
-            "does not measure"
-        )
-    if not math.isfinite(result.metrics.cost_of_transport):
-        raise TuneError(f"{needs[0]}: the cost of transport is not finite")

@@ -255,7 +255,10 @@ class GaitlabApp:
             self._preset_md = gui.add_markdown("")
         with tabs.add_tab("Quality"):
             self.quality = QualityPanel(
-                gui, render_rate=RENDER_RATE, has_contacts=backend.has_physics
+                gui,
+                render_rate=RENDER_RATE,
+                has_contacts=backend.has_physics,
+                mass=self.model.mass,
             )
         with tabs.add_tab("Status"):
             self._status_md = gui.add_markdown("starting…")

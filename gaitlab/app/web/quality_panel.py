@@ -57,8 +57,15 @@ def describe(m: GaitMetrics) -> str:
 class QualityPanel:
     """The Quality tab's widgets; build it inside the tab's context."""
 
-    def __init__(self, gui: viser.GuiApi, *, render_rate: float, has_contacts: bool) -> None:
-        self._recorder = QualityRecorder(render_rate, has_contacts=has_contacts)
+    def __init__(
+        self,
+        gui: viser.GuiApi,
+        *,
+        render_rate: float,
+        has_contacts: bool,
+        mass: float | None = None,
+    ) -> None:
+        self._recorder = QualityRecorder(render_rate, has_contacts=has_contacts, mass=mass)
         self._md = gui.add_markdown("Measuring… (the gait must run at full stride for 0.5 s)")
         points = int(PLOT_SECONDS * 5) + 1
         self._history: collections.deque[tuple[float, ...]] = collections.deque(maxlen=points)
