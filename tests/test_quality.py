@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from gaitlab.app.quality import QualityRecorder
@@ -51,3 +53,29 @@ def test_a_reset_or_a_pause_starts_the_window_afresh():
     runner.reset()
     recorder.add(runner.step())
     assert recorder.seconds == 0.0 and recorder.measure() is None
+
+
+def test_report_quality_table_shows_measured_values_and_dashes_for_the_rest():
+    from gaitlab.app.report import _quality_table
+
+    quality = {
+        "speed": [0.241, 0.0],
+        "commanded_speed": [0.24, 0.0],
+        "speed_ratio": 1.005,
+        "yaw_rate": 0.0,
+        "roll_rms": math.radians(0.3),
+        "pitch_rms": math.radians(0.2),
+        "height_rms": 0.0004,
+        "foot_slip": None,
+        "cost_of_transport": 0.717,
+        "duty_factor": [0.6, 0.6, 0.5, 0.5],
+        "phase_error": 0.05,
+        "fell": False,
+    }
+    lines = _quality_table("caption", [("trot", quality), ("gallop", None)])
+    header = lines[2].split(" | ")
+    trot = dict(zip(header, lines[4].split(" | "), strict=True))
+    assert trot["speed [m/s]"] == "0.241" and trot["cost of transport"] == "0.717"
+    assert trot["roll RMS [deg]"] == "0.3" and trot["foot slip [m/s]"] == "–"
+    assert trot["duty factor"] == "0.55" and trot["fell |"] == "no |"
+    assert lines[5].count("–") == len(header) - 1

@@ -154,6 +154,15 @@ def test_experiment_gaits_writes_metrics_and_plots(tmp_path):
     assert all(run["schedule"][0]["params"]["posture_gain"] == 0.0 for run in runs)
     for m in metrics.values():
         assert m["roll_rms_deg"] >= 0.0 and m["pitch_rms_deg"] >= 0.0
+    # Every gait's quality metrics, under the names of gaitlab.core.metrics.
+    trot = metrics["trot"]["quality"]
+    assert trot["speed_ratio"] == pytest.approx(1.0, abs=0.15)
+    assert 0.0 < trot["foot_slip"] < 0.05 and 0.1 < trot["cost_of_transport"] < 3.0
+    assert trot["fell"] is False and len(trot["duty_factor"]) == 4
+    assert runs[1]["quality"] == trot
+    assert metrics["gallop"]["fell"] and (
+        metrics["gallop"]["quality"] is None or metrics["gallop"]["quality"]["fell"]
+    )
 
 
 # -- feedback beyond the paper (issue 10) ------------------------------------------------------

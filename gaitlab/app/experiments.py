@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from gaitlab import __version__
+from gaitlab.app.quality import QualityRecorder
 from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.atomicfile import atomic_write_text
 from gaitlab.backends.base import Backend
@@ -87,6 +88,9 @@ class Recording:
     fell_at: float | None
     """Time of the first fall [s], or None."""
     fall_reason: str | None
+    quality: dict[str, Any] | None = None
+    """:class:`~gaitlab.core.metrics.GaitMetrics` (as a dict) of the schedule's last parameter
+    set, over its run at full stride; None if that was shorter than the metrics need."""
 
     @property
     def fell(self) -> bool:
@@ -116,6 +120,14 @@ def record(
         raise GaitlabError("a schedule starts with the parameters at t = 0")
     samples: list[RunnerSnapshot] = []
     backend = backend_factory(model)
+    recorder = QualityRecorder(
+        CONTROL_RATE, seconds=seconds, has_contacts=backend.has_physics, mass=model.mass
+    )
+
+    def on_tick(snap: RunnerSnapshot) -> None:
+        samples.append(snap)
+        recorder.add(snap)  # it starts afresh at each parameter change
+
     try:
         generator = GaitGenerator(
             model, schedule[0][1], dt=1.0 / CONTROL_RATE, initial=initial, seed=seed
@@ -125,7 +137,7 @@ def record(
         # Restart the oscillators so that t = 0 is the first tick of the gait.
         generator.reset(initial=initial, seed=seed)
         pending = list(schedule[1:])
-        runner.on_tick = samples.append
+        runner.on_tick = on_tick
         t0 = runner.latest.t
         for _ in range(round(seconds * CONTROL_RATE)):
             t = runner.latest.t - t0
@@ -146,6 +158,7 @@ def record(
         contact=np.array([s.state.foot_contact for s in samples]),
         fell_at=None if fall is None else float(fall.t - t0),
         fall_reason=None if fall is None else fall.fall,
+        quality=None if (m := recorder.measure()) is None else m.as_dict(),
     )
 
 
@@ -270,6 +283,7 @@ class Context:
                 "label": label,
                 "seconds": seconds,
                 "schedule": [{"t": t, "params": p.to_display()} for t, p in schedule],
+                "quality": rec.quality,
             }
         )
         return rec
@@ -300,6 +314,7 @@ def exp_gaits(ctx: Context) -> dict[str, Any]:
             # About the run's mean, over the whole run after the stand-up (a fall included).
             "roll_rms_deg": _deg(np.std(rec.rpy[:, 0])),
             "pitch_rms_deg": _deg(np.std(rec.rpy[:, 1])),
+            "quality": rec.quality,
             "paper": paper.get(gait, {}),
         }
         label = "gallop (bound)" if gait == "gallop" else gait
@@ -613,5 +628,17 @@ def summarize(name: str, doc: dict[str, Any]) -> str:
         f"feedback {doc['feedback']['balance']}"
     ]
     for exp, result in results.items():
-        lines.append(f"{exp}: {json.dumps(result['metrics'], default=_json_default)}")
+        lines.append(
+            f"{exp}: {json.dumps(_without_quality(result['metrics']), default=_json_default)}"
+        )
+    lines.append("gait-quality metrics of every run: metrics.json ('quality')")
     return "\n".join(lines)
+
+
+def _without_quality(metrics: Any) -> Any:
+    """The metrics less the bulky per-run 'quality' dicts (they are in metrics.json)."""
+    if isinstance(metrics, dict):
+        return {k: _without_quality(v) for k, v in metrics.items() if k != "quality"}
+    if isinstance(metrics, list):
+        return [_without_quality(v) for v in metrics]
+    return metrics

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,46 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+_QUALITY_COLUMNS = (
+    ("speed [m/s]", lambda q: q["speed"][0]),
+    ("commanded [m/s]", lambda q: q["commanded_speed"][0]),
+    ("speed ratio", lambda q: q["speed_ratio"]),
+    ("yaw rate [deg/s]", lambda q: math.degrees(q["yaw_rate"])),
+    ("roll RMS [deg]", lambda q: math.degrees(q["roll_rms"])),
+    ("pitch RMS [deg]", lambda q: math.degrees(q["pitch_rms"])),
+    ("height RMS [mm]", lambda q: 1000.0 * q["height_rms"]),
+    ("foot slip [m/s]", lambda q: q["foot_slip"]),
+    ("cost of transport", lambda q: q["cost_of_transport"]),
+    ("duty factor", lambda q: None if q["duty_factor"] is None else sum(q["duty_factor"]) / 4),
+    ("phase error [rad]", lambda q: q["phase_error"]),
+)
+
+
+def _cell(getter: Any, quality: dict[str, Any]) -> str:
+    try:
+        return _fmt(getter(quality))
+    except (KeyError, TypeError):  # a value not measured
+        return "–"
+
+
+def _quality_table(caption: str, rows: list[tuple[str, dict[str, Any] | None]]) -> list[str]:
+    """A markdown table of :class:`~gaitlab.core.metrics.GaitMetrics` dicts, one row each."""
+    lines = [
+        f"{caption}; – = not measured, or the run fell before the metrics had 0.5 s.",
+        "",
+        "| run | " + " | ".join(name for name, _ in _QUALITY_COLUMNS) + " | fell |",
+        "|---|" + "---|" * (len(_QUALITY_COLUMNS) + 1),
+    ]
+    for label, quality in rows:
+        if quality is None:
+            cells = ["–"] * (len(_QUALITY_COLUMNS) + 1)
+        else:
+            cells = [_cell(get, quality) for _, get in _QUALITY_COLUMNS]
+            cells.append(_fmt(quality.get("fell")))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def write_report(out: Path, doc: dict[str, Any]) -> Path:
     """Write ``out/report.md`` from the ``metrics.json`` document of an "all" run."""
     r = doc["results"]
@@ -66,6 +107,13 @@ def write_report(out: Path, doc: dict[str, Any]) -> Path:
             f"{_fmt(m['yaw_change'])} | {_fmt(m['mean_speed'])} | {fell} |"
         )
     lines += ["", "![gaits](gaits_cog.png)", ""]
+    lines += _quality_table(
+        "Gait quality of each gait (gaitlab's metrics over the run at full stride)",
+        [
+            ("gallop (a bound)" if g == "gallop" else g, m.get("quality"))
+            for g, m in r["gaits"]["metrics"].items()
+        ],
+    )
     lines += ["## 2. Changing stride frequency and stride length at t = 2.5 s (Fig. 9)", ""]
     lines += [
         "| experiment | change | mean speed before [m/s] | after [m/s] | ratio | fell |",
@@ -140,7 +188,16 @@ def write_report(out: Path, doc: dict[str, Any]) -> Path:
             f"| {m['commanded_direction_deg']:.0f} | {_fmt(m['travel_direction_deg'])} | {_fmt(m['distance'])} | "
             f"{_fmt(m['heading_drift_deg'])} | {fell} |"
         )
-    lines += ["", "![sidewalk](sidewalk.png)", "", _WHY_DIFFERENT.format(robot=doc["robot"]), ""]
+    lines += ["", "![sidewalk](sidewalk.png)", ""]
+    every = [
+        (f"{exp}: {run['label']}", run.get("quality"))
+        for exp, result in r.items()
+        if exp != "gaits"
+        for run in result.get("runs", [])
+    ]
+    lines += ["## 6. Gait quality of every run", ""]
+    lines += _quality_table("The schedule's last parameter set, over its run at full stride", every)
+    lines += [_WHY_DIFFERENT.format(robot=doc["robot"]), ""]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines))
     return path

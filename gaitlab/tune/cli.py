@@ -9,7 +9,6 @@ objective, a range outside the parameter's, LO >= HI, ``--ray`` without Ray, a s
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from collections.abc import Sequence
@@ -17,7 +16,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from gaitlab.core.params import apply_assignments
-from gaitlab.tune.errors import TuneError
 from gaitlab.tune.objectives import OBJECTIVES
 from gaitlab.tune.space import DEFAULT_SPACE
 
@@ -28,9 +26,6 @@ __all__ = ["EXIT_INTERRUPTED", "add_tune_command", "cmd_tune", "config_from_args
 
 EXIT_INTERRUPTED = 130
 """Exit status after Ctrl-C (the study and best.json are consistent)."""
-MAX_SECONDS = 600.0
-"""Longest episode [s]."""
-MAX_SEEDS = 100
 
 
 def _epilog() -> str:
@@ -122,24 +117,6 @@ def _start_preset(name_or_path: str, overrides: Sequence[str]) -> Preset:
     return Preset(preset.name, params, preset.description, preset.source)
 
 
-def _check_numbers(args: argparse.Namespace) -> None:
-    if not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise TuneError(f"--seconds: must be a positive number, got {args.seconds}")
-    from gaitlab.tune.episode import MIN_EPISODE_SECONDS
-
-    if not MIN_EPISODE_SECONDS <= args.seconds <= MAX_SECONDS:
-        raise TuneError(
-            f"--seconds: must be in [{MIN_EPISODE_SECONDS:g}, {MAX_SECONDS:g}] s "
-            "(the stride ramp takes 0.5 s, the metrics need 0.5 s more)"
-        )
-    if args.trials < 1:
-        raise TuneError(f"--trials: must be at least 1, got {args.trials}")
-    if not 1 <= args.seeds <= MAX_SEEDS:
-        raise TuneError(f"--seeds: must be in [1, {MAX_SEEDS}], got {args.seeds}")
-    if args.workers is not None and args.workers < 1:
-        raise TuneError(f"--workers: must be at least 1, got {args.workers}")
-
-
 def config_from_args(args: argparse.Namespace) -> Any:
     """The :class:`~gaitlab.tune.study.TuneConfig` of parsed arguments (nothing is written).
 
@@ -147,24 +124,18 @@ def config_from_args(args: argparse.Namespace) -> Any:
         GaitlabError: any invalid argument (one line).
     """
     from gaitlab.robot.catalog import load_robot
-    from gaitlab.tune.objectives import check_objectives, parse_objectives
-    from gaitlab.tune.space import parse_space
-    from gaitlab.tune.study import TuneConfig
+    from gaitlab.tune.objectives import parse_objectives
+    from gaitlab.tune.request import check_budget, make_config
 
-    objectives = parse_objectives(args.objective)
-    _check_numbers(args)
-    start = _start_preset(args.preset, args.overrides)
-    model = load_robot(args.robot)
-    fixed = [text.partition("=")[0].strip() for text in args.overrides]
-    space = parse_space(args.space, model=model, fixed=fixed)
-    if "body_height" not in space.names:
-        model.check_body_height(start.params.body_height)
-    check_objectives(objectives, start.params, target_speed=args.target_speed)
-    return TuneConfig(
+    parse_objectives(args.objective)  # the objective's error first, before any loading
+    check_budget(trials=args.trials, seconds=args.seconds, seeds=args.seeds, workers=args.workers)
+    return make_config(
         robot=args.robot,
-        start=start,
-        objectives=objectives,
-        space=space,
+        model=load_robot(args.robot),
+        start=_start_preset(args.preset, args.overrides),
+        objective=args.objective,
+        space=args.space,
+        fixed=[text.partition("=")[0].strip() for text in args.overrides],
         target_speed=args.target_speed,
         trials=args.trials,
         seconds=args.seconds,

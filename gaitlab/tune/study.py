@@ -268,13 +268,12 @@ def _distributions(space: TuneSpace) -> dict[str, Any]:
     return {d.name: optuna.distributions.FloatDistribution(d.low, d.high) for d in space.dimensions}
 
 
-def _open_study(out: Path, config: TuneConfig) -> tuple[Any, Any]:
-    """(study, storage) of ``out``, created or loaded."""
+def _open_study(out: Path | None, config: TuneConfig) -> tuple[Any, Any]:
+    """(study, storage) of ``out``, created or loaded; in memory when ``out`` is None."""
     optuna = _optuna()
-    path = out / STUDY_FILE
-    found = _existing_config(path)
+    found = None if out is None else _existing_config(out / STUDY_FILE)
     n_before = 0 if found is None else found[1]
-    storage = _storage(path)
+    storage = optuna.storages.InMemoryStorage() if out is None else _storage(out / STUDY_FILE)
     study = optuna.create_study(
         storage=storage,
         study_name=STUDY_NAME,
@@ -358,24 +357,32 @@ ProgressCallback = Callable[[int, int, Any, int], None]
 """(trials done, trials wanted, best trial or None, failed trials) after each trial."""
 
 
+class _StopRequested(Exception):
+    """``stop`` was set: end the run as Ctrl-C would."""
+
+
 def run_study(
     config: TuneConfig,
-    out: Path,
+    out: Path | None,
     executor: EpisodeExecutor,
     *,
     progress: ProgressCallback | None = None,
     after_trial: AfterTrial | None = None,
     write_report: bool = True,
+    stop: threading.Event | None = None,
 ) -> TuneResult:
     """Run (or resume) the study of ``config`` in ``out`` (created if needed) on ``executor``.
 
     Args:
         config: the request.
-        out: output folder: ``study.db``, ``best.json``, ``trials.csv``, ``report.md``, PNGs.
+        out: output folder: ``study.db``, ``best.json``, ``trials.csv``, ``report.md``, PNGs;
+            None keeps the study in memory and writes nothing (the web page's Tune tab).
         executor: where episodes run (not closed here).
         progress: called after each trial.
         after_trial: called with each finished trial (tests raise KeyboardInterrupt here).
         write_report: write ``report.md`` and its figures at the end.
+        stop: when set (from another thread, which should also call ``executor.stop()``), the
+            run ends as after Ctrl-C: trials in flight are marked interrupted.
 
     Raises:
         TuneError: the folder holds a study made with other options.
@@ -384,8 +391,19 @@ def run_study(
 
     from gaitlab.tune.outputs import pick_best, write_best, write_trials_csv
 
-    check_resumable(out, config)
-    out.mkdir(parents=True, exist_ok=True)
+    def stopping() -> bool:
+        return stop is not None and stop.is_set()
+
+    def write_files(best: FrozenTrial | None) -> None:
+        if out is None:
+            return
+        if best is not None:
+            write_best(out, config, best)
+        write_trials_csv(out, config, study)
+
+    if out is not None:
+        check_resumable(out, config)
+        out.mkdir(parents=True, exist_ok=True)
     study, storage = _open_study(out, config)
     _fail_abandoned(study, storage)
     distributions = _distributions(config.space)
@@ -399,6 +417,8 @@ def run_study(
         baseline_doc = study.user_attrs.get(BASELINE_ATTR)
         if baseline_doc is None:
             baseline = evaluate_params(config, executor, [config.start.params])[0]
+            if stopping():
+                raise _StopRequested
             study.set_user_attr(BASELINE_ATTR, baseline.as_json())
         else:
             baseline = TrialOutcome.from_json(baseline_doc)
@@ -410,12 +430,16 @@ def run_study(
             done = sum(counted(t) for t in trials)
             if done >= config.trials:
                 break
+            if stopping():
+                raise _StopRequested
             n = min(executor.workers, config.trials - done)
             asked, told = [], set()
             for _ in range(n):
                 asked.append(study.ask(distributions))
             batch = [config.space.apply(config.start.params, t.params) for t in asked]
             outcomes = evaluate_params(config, executor, batch)
+            if stopping():  # the episodes were cut short: not results
+                raise _StopRequested
             for trial, outcome in zip(asked, outcomes, strict=True):
                 trial.set_user_attr(OUTCOME_ATTR, outcome.as_json())
                 if outcome.values is None:
@@ -427,7 +451,8 @@ def run_study(
                 best = pick_best(study, config.objectives)
                 if best is not None and best.number != best_number:
                     best_number = best.number
-                    write_best(out, config, best)
+                    if out is not None:
+                        write_best(out, config, best)
                 if progress is not None:
                     failed = sum(
                         t.state == TrialState.FAIL and counted(t)
@@ -436,8 +461,9 @@ def run_study(
                     progress(done + len(told), config.trials, best, failed)
                 if after_trial is not None:
                     after_trial(frozen)
-            write_trials_csv(out, config, study)
-    except KeyboardInterrupt:
+            if out is not None:
+                write_trials_csv(out, config, study)
+    except (KeyboardInterrupt, _StopRequested):
         interrupted = True
         executor.stop()
     finally:
@@ -449,12 +475,10 @@ def run_study(
                     study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
             _fail_abandoned(study, storage)  # one asked just as Ctrl-C came
             best = pick_best(study, config.objectives)
-            if best is not None:
-                write_best(out, config, best)
-            write_trials_csv(out, config, study)
+            write_files(best)
             baseline_doc = study.user_attrs.get(BASELINE_ATTR)
             baseline = TrialOutcome.from_json(baseline_doc) if baseline_doc else None
-            if write_report and baseline is not None:
+            if write_report and out is not None and baseline is not None:
                 from gaitlab.tune.report import write_report as write_md
 
                 write_md(out, config, study, baseline, best)
