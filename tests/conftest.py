@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from gaitlab.backends.emulator import FirmwareEmulator
-from gaitlab.backends.serial_backend import SerialBackend
 from gaitlab.robot.catalog import load_robot
+from gaitlab.serial.backend import SerialBackend
+from gaitlab.serial.emulator import FirmwareEmulator
 
 
 @pytest.fixture(scope="module")

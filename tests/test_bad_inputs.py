@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
+import gaitlab.serial as p
 from gaitlab.app.cli import main
-from gaitlab.backends import protocol as p
 
 GOOD_PRESET = (
     '{"schema": "gaitlab-preset", "version": 1, "name": "ok", "params": {"stride_length": 0.05}}'
@@ -221,7 +221,7 @@ FRAMES = {
 
 @pytest.mark.parametrize("name", sorted(FRAMES))
 def test_a_corrupt_serial_frame_is_dropped_and_the_link_resynchronises(name):
-    decoder = p.FrameDecoder(on_malformed=lambda *_: None)
+    decoder = p.FrameDecoder(on_reject=lambda _: None)
     good = p.encode_frame(p.Arm(), 9)
     assert decoder.feed(FRAMES[name]) == []
     assert decoder.feed(good) == [p.Arm()]

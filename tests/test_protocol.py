@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gaitlab.backends import protocol as p
+import gaitlab.serial as p
 from gaitlab.errors import GaitlabError
 
 
@@ -52,10 +52,12 @@ def test_cobs_reference_vectors(raw, encoded):
 
 
 @given(st.binary(max_size=600))
-def test_cobs_round_trip_has_no_zero_and_known_length(data):
+def test_cobs_round_trip_has_no_zero_and_bounded_length(data):
     encoded = p.cobs_encode(data)
     assert 0 not in encoded
-    assert len(encoded) == len(data) + 1 + len(data) // 254
+    assert len(data) + 1 <= len(encoded) <= len(data) + 1 + len(data) // 254
+    if len(data) < 254:
+        assert len(encoded) == len(data) + 1  # every body of this protocol version
     assert p.cobs_decode(encoded) == data
 
 
@@ -89,6 +91,25 @@ def test_non_finite_angles_are_never_encoded(bad):
     with pytest.raises(p.ProtocolError):
         p.Targets.from_radians(q)
     assert issubclass(p.ProtocolError, GaitlabError)
+
+
+@pytest.mark.parametrize(
+    ("radians", "counts"),
+    [
+        (0.0001, 1),  # 0.5 counts: half to even would give 0
+        (-0.0001, -1),
+        (0.0005, 3),  # 2.5 counts: half to even would give 2
+        (-0.0005, -3),
+        (0.7227, 3614),  # the TARGETS example of the document: ties either way
+        (-1.4455, -7228),
+        (0.00029999, 1),
+    ],
+)
+def test_angles_round_half_away_from_zero_like_c_lround(radians, counts):
+    """Decision 1: counts = sign(v) * floor(|v| / 2e-4 + 0.5), in double precision."""
+    assert p.encode_angles([radians]) == (counts,)
+    expected = math.copysign(math.floor(abs(radians) / 2e-4 + 0.5), radians)
+    assert counts == expected
 
 
 def test_out_of_range_angle_is_refused_not_wrapped():
@@ -178,14 +199,48 @@ def test_bad_crc_is_counted_and_dropped_and_the_next_frame_decodes():
     assert decoder.stats.crc_errors == 1 and decoder.stats.frames_ok == 1
 
 
-def test_good_crc_but_wrong_size_or_type_is_malformed_and_reported():
+def test_good_crc_but_wrong_size_type_or_value_is_malformed_with_a_typed_reason():
     seen = []
-    decoder = p.FrameDecoder(on_malformed=lambda t, s, why: seen.append((t, s)))
+    decoder = p.FrameDecoder(on_reject=seen.append)
     short_targets = p.HEADER.pack(p.Targets.TYPE, 5) + b"\x01\x02"
     unknown = p.HEADER.pack(0x7E, 6)
-    assert decoder.feed(_frame_with(short_targets) + _frame_with(unknown)) == []
-    assert decoder.stats.malformed == 2
-    assert seen == [(p.Targets.TYPE, 5), (0x7E, 6)]
+    undefined_limit = p.HEADER.pack(p.SetLimits.TYPE, 7) + struct.pack("<36h", *([-32768] * 36))
+    stream = _frame_with(short_targets) + _frame_with(unknown) + _frame_with(undefined_limit)
+    assert decoder.feed(stream) == []
+    assert decoder.stats.malformed == 3
+    R = p.RejectReason
+    assert [(e.reason, e.type_id, e.seq) for e in seen] == [
+        (R.BAD_LENGTH, p.Targets.TYPE, 5),
+        (R.UNKNOWN_TYPE, 0x7E, 6),
+        (R.INVALID_VALUE, p.SetLimits.TYPE, 7),
+    ]
+    assert all(e.reason.past_crc for e in seen)
+
+
+@pytest.mark.parametrize(
+    ("chunk", "reason"),
+    [
+        (p.cobs_encode(b"\x10\x01\x00\xce"), p.RejectReason.TOO_SHORT),  # 4 bytes decoded
+        (b"\x05\x11\x22", p.RejectReason.FRAMING),
+        (b"\x01" * 300, p.RejectReason.OVERSIZE),
+        (p.encode_frame(p.Arm(), 1)[1:-2] + b"\x01", p.RejectReason.CRC),
+    ],
+)
+def test_each_rejection_carries_its_reason_and_counts(chunk, reason):
+    seen = []
+    decoder = p.FrameDecoder(on_reject=seen.append)
+    assert decoder.feed(b"\x00" + chunk + b"\x00") == []
+    assert [e.reason for e in seen] == [reason]
+    assert decoder.reasons[reason] == 1 and decoder.stats.rejected == 1
+    assert not reason.past_crc and seen[0].type_id is None
+
+
+def test_minimum_length_is_checked_after_cobs_decoding():
+    """Decision 7: a 5-byte body is long enough whatever its encoded length."""
+    body = p.HEADER.pack(p.Arm.TYPE, 3)
+    body += p.CRC.pack(p.crc16_ccitt_false(body))
+    assert len(body) == p.MIN_BODY
+    assert p.FrameDecoder().feed(b"\x00" + p.cobs_encode(body) + b"\x00") == [p.Arm()]
 
 
 def test_bytes_before_the_first_delimiter_are_skipped_and_oversize_chunks_dropped():
@@ -287,3 +342,23 @@ def test_chunking_does_not_matter(msgs, cuts):
         pos += cut
     parts += decoder.feed(stream[pos:])
     assert whole == parts == msgs
+
+
+@given(
+    st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
+    st.lists(st.floats(-10, 10), min_size=3, max_size=3),
+)
+def test_imu_frame_rotations_match_the_rotation_matrix_and_invert(quat, v):
+    from gaitlab.serial.units import rotate_body_to_world, rotate_world_to_body
+
+    w, x, y, z = np.asarray(quat) / np.linalg.norm(quat)
+    world_from_body = np.array(  # independent: the textbook matrix of a unit quaternion
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    q, v = np.array([w, x, y, z]), np.asarray(v)
+    assert np.allclose(rotate_body_to_world(q, v), world_from_body @ v, atol=1e-9)
+    assert np.allclose(rotate_world_to_body(q, rotate_body_to_world(q, v)), v, atol=1e-9)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-import gaitlab.backends.protocol as p
+import gaitlab.serial as p
 
 DOC = Path(p.__file__).with_name("serial_protocol.md")
 
@@ -97,3 +97,12 @@ def test_doc_states_and_error_codes_match_the_enums():
 def test_doc_angle_unit_matches_the_code():
     assert "2e-4 rad" in _doc_text()
     assert p.ANGLE_LSB == 2e-4
+
+
+def test_doc_records_the_eleven_protocol_decisions():
+    text = _doc_text()
+    section = text[text.index("## 11. Decisions") :]
+    numbers = re.findall(r"^(\d+)\. \*\*", section, flags=re.MULTILINE)
+    assert numbers == [str(i) for i in range(1, 12)]
+    assert "half away from zero" in text and "a rejected HELLO, HEARTBEAT or TARGETS" in text
+    assert "(HELLO, HEARTBEAT and TARGETS are never answered)" not in text

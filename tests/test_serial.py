@@ -17,21 +17,21 @@ import tty
 import numpy as np
 import pytest
 
+import gaitlab.serial as p
 from gaitlab.app.runner import RunMode, Runner
-from gaitlab.backends import protocol as p
 from gaitlab.backends.base import BackendError
-from gaitlab.backends.calibration import (
+from gaitlab.core.params import GaitParams
+from gaitlab.robot.catalog import load_robot
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.serial import State
+from gaitlab.serial.backend import SerialBackend, auto_telemetry_rate, list_ports
+from gaitlab.serial.calibration import (
     DEFAULT_LIMIT_MARGIN,
     CalibrationError,
     default_calibration,
     load_calibration,
     save_calibration,
 )
-from gaitlab.backends.protocol import Fault, State
-from gaitlab.backends.serial_backend import SerialBackend, auto_telemetry_rate, list_ports
-from gaitlab.core.params import GaitParams
-from gaitlab.robot.catalog import load_robot
-from gaitlab.robot.generator import GaitGenerator
 
 RATE = 300.0
 
@@ -137,11 +137,17 @@ def test_silent_port_and_missing_port_give_clear_errors(make_backend):
 
 
 def test_auto_telemetry_rate_fits_the_baud_rate():
+    """Decision 9: the largest multiple of 10 Hz that keeps TELEMETRY plus the 50 Hz
+    HEARTBEAT_REPLY within 60 % of the firmware-to-host direction."""
     assert auto_telemetry_rate(1_000_000) == 300
-    assert auto_telemetry_rate(115_200) == 100
+    assert auto_telemetry_rate(115_200) == 90
+    assert auto_telemetry_rate(230_400) == 190
     frame = p.Telemetry.payload_size() + p.FRAME_OVERHEAD
-    for baud in (57_600, 115_200, 230_400):
-        assert auto_telemetry_rate(baud) * frame <= 0.6 * baud / 10
+    replies = 50 * (p.HeartbeatReply.payload_size() + p.FRAME_OVERHEAD)
+    for baud in (57_600, 115_200, 230_400, 500_000):
+        rate = auto_telemetry_rate(baud)
+        assert rate * frame + replies <= 0.6 * baud / 10
+        assert rate == 300 or (rate + 10) * frame + replies > 0.6 * baud / 10  # the largest
 
 
 def test_list_ports_returns_device_description_pairs():
@@ -252,20 +258,6 @@ def test_watchdog_holds_then_goes_limp_when_the_host_falls_silent(make_emulator,
     # Parking at the rest pose, then torque off.
     assert wait_until(lambda: not emulator.torque_on, timeout=3.0)
     assert np.allclose(emulator.q_servo, emulator.setpoint_servo)
-
-
-def test_hold_keeps_the_last_target(make_emulator, make_backend):
-    emulator = make_emulator()
-    backend = make_backend(emulator.device, hold_timeout=0.05, limp_timeout=5.0)
-    q0 = backend.reset(np.zeros((4, 3)), base_height=0.2).q
-    backend.arm()
-    drive(backend, 0.1, lambda t: q0 + 0.02)
-    last = p.decode_angles(emulator.applied_targets[-1][1])
-    assert wait_until(lambda: emulator.state == State.HOLD)
-    assert wait_until(lambda: np.allclose(emulator.q_servo, last, atol=1e-3))
-    assert emulator.torque_on and backend.status.armed
-    drive(backend, 0.05, lambda t: q0 + 0.02)  # targets again: back to ARMED
-    assert emulator.state == State.ARMED
 
 
 # ---------------------------------------------------------------------------- faults
@@ -412,9 +404,13 @@ def test_targets_beyond_the_limits_are_clamped_and_reported(model, make_emulator
     backend.arm()
     wild = q0.copy()
     wild[0, 1] = cal.upper[0, 1] + 0.5  # RF hip beyond its upper limit
-    drive(backend, 0.5, lambda t: wild)
+    # Until the joint reaches the limit (a busy machine may need longer than the 0.15 s the
+    # rate limit takes).
+    at_limit = lambda state: abs(state.q[0, 1] - cal.upper[0, 1]) < 0.01  # noqa: E731
+    states = drive(backend, 5.0, lambda t: wild, until=at_limit)
+    assert at_limit(states[-1])
     stats = backend.stats
-    assert stats["clamped_targets"] > 100
+    assert stats["clamped_targets"] >= len(states) > 10
     assert "FR_upper_joint" in backend.last_clamp and "upper limit" in backend.last_clamp
     assert "clamped" in backend.status.message
     lower, upper, _ = emulator.limits
@@ -422,7 +418,6 @@ def test_targets_beyond_the_limits_are_clamped_and_reported(model, make_emulator
         q = p.decode_angles(raw)
         assert np.all(q >= lower - p.ANGLE_LSB) and np.all(q <= upper + p.ANGLE_LSB)
     assert emulator.stats["targets_clamped"] == 0  # the host's clamp matched the firmware's
-    assert wait_until(lambda: abs(emulator.q_urdf[0, 1] - cal.upper[0, 1]) < 0.01)
 
 
 def test_nan_targets_never_reach_the_wire(make_emulator, make_backend):
@@ -449,100 +444,9 @@ def test_nan_targets_never_reach_the_wire(make_emulator, make_backend):
     assert {raw for _, raw in emulator.applied_targets} == {valid}
 
 
-def _raw_link(device):
-    """A bare pyserial port and decoder, to talk to the emulator frame by frame."""
-    import serial
-
-    port = serial.Serial(device, 1_000_000, timeout=0, write_timeout=0.1)
-    decoder = p.FrameDecoder()
-    seq = [0]
-
-    def send(msg):
-        port.write(p.encode_frame(msg, seq[0]))
-        seq[0] += 1
-        return seq[0] - 1
-
-    def receive(kind, predicate=lambda m: True, timeout=1.0):
-        found = []
-
-        def poll():
-            for m in decoder.feed(port.read(4096)):
-                if isinstance(m, kind) and predicate(m):
-                    found.append(m)
-            return bool(found)
-
-        assert wait_until(poll, timeout), f"no {kind.__name__}"
-        return found[0]
-
-    def ack(msg):
-        s = send(msg)
-        return receive(p.Ack, lambda m: m.acked_seq == s).error
-
-    return port, send, receive, ack
-
-
-def test_emulated_firmware_follows_the_documented_rules(model, make_emulator):
-    emulator = make_emulator()
-    port, send, receive, ack = _raw_link(emulator.device)
-    try:
-        E = p.ErrorCode
-        assert ack(p.Arm()) == E.NO_HANDSHAKE  # nothing before a HELLO...
-        assert ack(p.Estop()) == E.OK  # ...except the e-stop
-        send(p.Hello())
-        reply = receive(p.HelloReply)
-        assert (reply.version, reply.joint_count, reply.state) == (1, 12, State.ESTOP)
-        assert ack(p.Arm()) == E.ESTOP_LATCHED  # latched across the HELLO
-        assert ack(p.ClearEstop()) == E.OK
-        assert ack(p.Arm()) == E.NOT_CONFIGURED  # no limits yet
-        assert ack(p.Configure(hold_timeout_ms=5)) == E.INVALID_VALUE
-        lo, hi = np.full(12, -0.5), np.full(12, 0.5)
-        lo[[1, 4, 7, 10]], hi[[1, 4, 7, 10]] = 0.8, 1.5
-        lo[[2, 5, 8, 11]], hi[[2, 5, 8, 11]] = -2.5, -2.0
-        assert ack(p.SetLimits.from_radians(lo, hi, np.full(12, 5.0))) == E.OK
-        assert ack(p.SetRest.from_radians(np.full(12, 3.0))) == E.INVALID_VALUE
-        assert ack(p.Arm()) == E.OK
-        assert ack(p.Arm()) == E.OK  # idempotent
-        assert ack(p.Configure()) == E.BAD_STATE  # no reconfiguration while armed
-        beyond = np.clip(emulator.q_servo, lo, hi)
-        beyond[0] = 1.2  # abduction beyond its +0.5 limit
-        send(p.Targets.from_radians(beyond))
-        tel = receive(p.Telemetry, lambda m: m.faults & Fault.TARGET_CLAMPED)
-        assert tel.state == State.ARMED
-        assert wait_until(lambda: abs(emulator.setpoint_servo[0] - 0.5) < 1e-9)
-        hb = p.Heartbeat(host_time_us=123456)
-        send(hb)
-        assert receive(p.HeartbeatReply).host_time_us == 123456
-        assert ack(p.Disarm()) == E.OK
-        assert emulator.state == State.IDLE
-        inject = emulator.inject_fault
-        inject(Fault.SERVO_ERROR)
-        assert receive(p.Telemetry, lambda m: m.state == State.FAULT).faults & Fault.SERVO_ERROR
-        assert ack(p.ClearEstop()) == E.FAULT_ACTIVE
-        inject(Fault.SERVO_ERROR, active=False)
-        assert ack(p.ClearEstop()) == E.OK and emulator.state == State.IDLE
-    finally:
-        port.close()
-
-
-def test_emulated_firmware_answers_frames_it_cannot_use(make_emulator):
-    emulator = make_emulator()
-    port, send, receive, ack = _raw_link(emulator.device)
-
-    def framed(body):
-        crc = p.crc16_ccitt_false(body).to_bytes(2, "little")
-        return b"\x00" + p.cobs_encode(body + crc) + b"\x00"
-
-    try:
-        port.write(framed(p.HEADER.pack(0x7E, 100)))
-        assert receive(p.Ack, lambda m: m.acked_seq == 100).error == p.ErrorCode.UNKNOWN_TYPE
-        port.write(framed(p.HEADER.pack(p.SetRest.TYPE, 101) + b"\x01"))
-        assert receive(p.Ack, lambda m: m.acked_seq == 101).error == p.ErrorCode.BAD_LENGTH
-        not_a_pose = (-32768).to_bytes(2, "little", signed=True) * 12
-        port.write(framed(p.HEADER.pack(p.SetRest.TYPE, 102) + not_a_pose))
-        assert receive(p.Ack, lambda m: m.acked_seq == 102).error == p.ErrorCode.INVALID_VALUE
-        assert emulator.stats["rx_malformed"] == 3
-    finally:
-        port.close()
+# The firmware's own rules (commands per state, rejected frames and their ACKs, the e-stop latch,
+# clamping, the watchdog's timing) are tested on the pure state machine with a fake clock in
+# tests/test_firmware.py, and against any device by tests/test_check_device.py.
 
 
 # ---------------------------------------------------------------------------- calibration

@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 import serial
 
+import gaitlab.serial as p
 from gaitlab.app.runner import RunMode, Runner
-from gaitlab.backends import protocol as p
 from gaitlab.backends.base import BackendError
-from gaitlab.backends.protocol import State
-from gaitlab.backends.serial_backend import SerialBackend
-from gaitlab.backends.serial_port import open_port, port_fd, write_all
 from gaitlab.core.params import GaitParams
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
+from gaitlab.serial import State
+from gaitlab.serial.backend import SerialBackend
+from gaitlab.serial.port import open_port, port_fd, write_all
 
 HANDSHAKE_TIMEOUT = 2.0
 """The default: 10 HELLOs, 0.2 s apart."""
@@ -116,7 +116,9 @@ def test_reconnect_to_an_unresponsive_device_keeps_the_control_loop_ticking(
         status = backend.status
         assert not status.armed and not status.estopped
         assert "connected to" in status.message
-        assert wait_until(lambda: emulator.state == State.IDLE)  # the HELLO disarmed it too
+        # Disarmed: the 600 s stall sent the firmware straight to LIMP when its loop resumed
+        # (decision 11); a HELLO would have disarmed an ARMED or HOLD firmware too.
+        assert wait_until(lambda: emulator.state in (State.IDLE, State.LIMP))
         applied = len(emulator.applied_targets)
         tick = runner.latest.tick
         assert wait_until(lambda: runner.latest.tick >= tick + 30)

@@ -71,8 +71,8 @@ def build_backend(args: argparse.Namespace, model):  # noqa: ANN001, ANN201
         raise GaitlabError(
             "--backend serial needs --device (see `gaitlab ports`, `gaitlab emulate`)"
         )
-    from gaitlab.backends.calibration import default_calibration_path, load_calibration
-    from gaitlab.backends.serial_backend import SerialBackend
+    from gaitlab.serial.backend import SerialBackend
+    from gaitlab.serial.calibration import default_calibration_path, load_calibration
 
     kwargs = {"baud": args.baud}
     calibration = args.calibration or default_calibration_path(model)
@@ -87,6 +87,11 @@ def build_backend(args: argparse.Namespace, model):  # noqa: ANN001, ANN201
 
 
 def run_serve(args: argparse.Namespace) -> int:
+    from gaitlab.core.jit import ensure_compiled
+
+    # Load the compiled kernels (numba, from its on-disk cache) while the web app is imported:
+    # the robot model below waits for them (ensure_compiled is thread-safe and runs once).
+    threading.Thread(target=ensure_compiled, name="gaitlab-jit", daemon=True).start()
     from gaitlab.app.runner import Runner
     from gaitlab.app.web import GaitlabApp
     from gaitlab.robot.catalog import load_robot

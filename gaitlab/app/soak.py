@@ -54,11 +54,11 @@ def run_soak(
     """
     from gaitlab.app.runner import Runner
     from gaitlab.app.web import GaitlabApp
-    from gaitlab.backends.serial_backend import SerialBackend
-    from gaitlab.backends.serial_bench import emulator_process
     from gaitlab.robot.catalog import load_robot
     from gaitlab.robot.generator import GaitGenerator
     from gaitlab.robot.presets import PresetLibrary
+    from gaitlab.serial.backend import SerialBackend
+    from gaitlab.serial.process import emulator_process
 
     if not minutes > 0 or not reload_every > 0:
         raise GaitlabError("--minutes and --reload-every must be positive")

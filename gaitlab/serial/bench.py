@@ -1,76 +1,51 @@
 """Serial link benchmark: the SerialBackend at 300 Hz against the emulated firmware on a pty.
 
-The emulator runs in its own process (``python -c`` calling
-:func:`~gaitlab.backends.emulator.main_emulate`): a microcontroller is another CPU, and in this
-process it would compete for the GIL with the backend's I/O thread and distort the round trips.
+The emulator runs in its own process (:func:`~gaitlab.serial.process.emulator_process`):
+a microcontroller is another CPU, and in this process it would compete for the GIL with the
+backend's I/O thread and distort the round trips.
 The host side is a 300 Hz loop sleeping to monotonic deadlines, stepping a sine around the
 measured pose while armed. Benchmarks print numbers; no test asserts on them.
 """
 
 from __future__ import annotations
 
-import contextlib
-import signal
+import binascii
 import statistics
-import subprocess
 import sys
 import time
-from collections.abc import Iterator
+import timeit
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 
 import numpy as np
 
-from gaitlab.backends.base import BackendError
-from gaitlab.backends.serial_backend import SerialBackend
 from gaitlab.robot.catalog import load_robot
+from gaitlab.robot.model import RobotModel
+from gaitlab.serial import framing
+from gaitlab.serial import messages as m
+from gaitlab.serial.backend import SerialBackend
+from gaitlab.serial.conformance import run_checks
+from gaitlab.serial.process import emulator_process
 
-__all__ = ["bench_serial", "emulator_process"]
+__all__ = ["bench_framing", "bench_serial", "check_device_seconds", "drive_link"]
 
 ONE_MBAUD_BYTES_PER_S = 1_000_000 / 10
 """Capacity of a 1 Mbaud 8N1 link, each direction [bytes/s]."""
 
 
-_EMULATOR_CODE = """
-import argparse, sys
-from gaitlab.backends.emulator import main_emulate
-args = argparse.Namespace(robot=sys.argv[1], baud=float(sys.argv[2]) or None,
-                          telemetry_rate=100.0, drop=0.0, corrupt=0.0, physics=False, seed=None)
-sys.exit(main_emulate(args))
-"""
-
-
-@contextlib.contextmanager
-def emulator_process(robot: str, *, baud: float | None = None) -> Iterator[str]:
-    """Run the firmware emulator for ``robot`` in its own process; yield its pty path.
-
-    ``baud``: impose that link's wire time (None: as fast as the pty goes). The process gets
-    SIGINT on exit (and SIGKILL if it does not end within 5 s).
-
-    Raises:
-        BackendError: the emulator did not start.
-    """
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _EMULATOR_CODE, robot, str(baud or 0)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
-    try:
-        device = proc.stdout.readline().strip() if proc.stdout else ""
-        if not device:
-            raise BackendError("the emulator process did not start")
-        yield device
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(1.0)
-
-
-def _run(robot: str, seconds: float, *, baud: float | None) -> dict[str, float]:
-    with emulator_process(robot, baud=baud) as device:
-        model = load_robot(robot)
+def drive_link(
+    robot: str,
+    seconds: float,
+    *,
+    baud: float | None,
+    model: RobotModel | None = None,
+    open_device: Callable[[], AbstractContextManager[str]] | None = None,
+) -> dict[str, float]:
+    """Drive the link for ``seconds``; the device is the emulator for ``robot`` unless
+    ``open_device`` yields another one (the native C firmware: ``firmware_bench``)."""
+    opened = open_device() if open_device is not None else emulator_process(robot, baud=baud)
+    with opened as device:
+        model = model or load_robot(robot)
         rate = 300.0
         with SerialBackend(model, device, keep_sent_targets=int(rate * seconds * 2)) as backend:
             q0 = backend.reset(np.zeros((4, 3)), base_height=0.2).q
@@ -139,15 +114,77 @@ def bench_serial(quick: bool = False, *, robot: str = "a1") -> dict[str, float]:
         against a 1 Mbaud link), and more.
     """
     seconds = 1.0 if quick else 5.0
-    result = _run(robot, seconds, baud=None)
+    result = drive_link(robot, seconds, baud=None)
     if not quick:
-        wired = _run(robot, seconds, baud=1_000_000)
+        wired = drive_link(robot, seconds, baud=1_000_000)
         for key in ("serial_rate_hz", "serial_rtt_ms_p50", "serial_rtt_ms_p99"):
             result[f"{key}_1mbaud_wire"] = wired[key]
     return result
 
 
+def check_device_seconds(robot: str = "a1") -> dict[str, float]:
+    """The whole ``gaitlab check-device`` suite against the emulator (in its own process).
+
+    Returns:
+        ``check_device_seconds`` (the suite's wall time) and ``check_device_passed`` (1 or 0).
+    """
+    with emulator_process(robot) as device:
+        report = run_checks(device)
+    return {
+        "check_device_seconds": round(report.seconds, 2),
+        "check_device_passed": int(report.passed),
+    }
+
+
+def _crc_bitwise(data: bytes) -> int:
+    """The loop of the protocol document's C listing, in Python (what the code used before)."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def _cobs_loop(data: bytes) -> bytes:
+    """A hand-written COBS encoder (the code before the ``cobs`` package), for comparison."""
+    out = bytearray()
+    for block in data.split(b"\x00"):
+        while len(block) >= 254:
+            out += b"\xff" + block[:254]
+            block = block[254:]
+        out.append(len(block) + 1)
+        out += block
+    return bytes(out)
+
+
+def bench_framing(number: int = 20_000) -> dict[str, float]:
+    """Framing costs [us] for one TELEMETRY frame (63-byte body): CRC and COBS by the library
+    calls against hand-written loops, and a whole frame encoded and decoded."""
+    msg = m.Telemetry(q=tuple(range(12)))
+    body = framing.HEADER.pack(msg.TYPE, 7) + msg.pack()
+    encoded = framing.cobs_encode(body + framing.CRC.pack(framing.crc16_ccitt_false(body)))
+    frame = framing.encode_frame(msg, 7)
+    decoder = framing.FrameDecoder()
+
+    def us(fn) -> float:  # noqa: ANN001
+        return round(min(timeit.repeat(fn, number=number, repeat=3)) / number * 1e6, 3)
+
+    return {
+        "framing_crc_us": us(lambda: binascii.crc_hqx(body, 0xFFFF)),
+        "framing_crc_loop_us": us(lambda: _crc_bitwise(body)),
+        "framing_cobs_encode_us": us(lambda: framing.cobs_encode(body)),
+        "framing_cobs_loop_us": us(lambda: _cobs_loop(body)),
+        "framing_cobs_decode_us": us(lambda: framing.cobs_decode(encoded)),
+        "framing_encode_frame_us": us(lambda: framing.encode_frame(msg, 7)),
+        "framing_decode_frame_us": us(lambda: decoder.feed(frame)),
+    }
+
+
 if __name__ == "__main__":
     import json
 
-    print(json.dumps(bench_serial(quick="--quick" in sys.argv[1:]), indent=2))
+    figures = bench_framing()
+    figures.update(check_device_seconds())
+    figures.update(bench_serial(quick="--quick" in sys.argv[1:]))
+    print(json.dumps(figures, indent=2))

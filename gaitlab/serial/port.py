@@ -1,6 +1,6 @@
 """The port under the serial backend: opening it, waking its reader, writing frames.
 
-Kept apart from :mod:`gaitlab.backends.serial_backend` (the session, the safety logic): these
+Kept apart from :mod:`gaitlab.serial.link` (the session, the I/O thread): these
 are the few places where pyserial's own behaviour matters.
 
 * :func:`write_all` decides a write timeout by the bytes left unwritten, not by the time the
