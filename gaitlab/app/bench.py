@@ -15,7 +15,7 @@ from gaitlab.errors import GaitlabError
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.model import RobotModel
 
-__all__ = ["bench_generator", "run_bench"]
+__all__ = ["bench_generator", "bench_jit_compile", "bench_startup", "run_bench"]
 
 BATCH_SIZE = 4096
 
@@ -64,6 +64,76 @@ def bench_generator(model: RobotModel, *, quick: bool = False) -> dict[str, floa
         "ticks_timed": n1,
         "batch_ticks_timed": nb,
     }
+
+
+def bench_jit_compile() -> dict[str, float | str]:
+    """``jit_compile_s``: compiling every kernel from cold, in a fresh process with an empty
+    numba cache (``NUMBA_CACHE_DIR`` set to a new temporary directory)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    script = (
+        "import json; from gaitlab.core import jit, kernels; s = jit.ensure_compiled();"
+        " print(json.dumps([s.compiled, s.compile_seconds]))"
+    )
+    with tempfile.TemporaryDirectory(prefix="gaitlab-cold-cache-") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        env.pop("GAITLAB_NO_JIT", None)
+        done = subprocess.run(
+            [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600
+        )
+    if done.returncode != 0:
+        return {"jit_error": done.stderr.strip().splitlines()[-1:][0] if done.stderr else "?"}
+    compiled, seconds = json.loads(done.stdout.strip().splitlines()[-1])
+    if not compiled:
+        return {"jit_error": "numba is not in use (plain-Python fallback)"}
+    return {"jit_compile_s": round(seconds, 2)}
+
+
+def bench_startup(robot: str, *, timeout: float = 60.0) -> dict[str, float | str]:
+    """``startup_s``: wall time from starting ``gaitlab serve`` (warm numba cache) to its first
+    HTTP answer; the server is then stopped."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import urllib.error
+    import urllib.request
+
+    with socket.socket() as probe:  # a free port for the server
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    command = [sys.executable, "-m", "gaitlab.app.cli", "serve", "--robot", robot]
+    start = time.perf_counter()
+    server = subprocess.Popen(
+        [*command, "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    answered = None
+    try:
+        while time.perf_counter() - start < timeout and server.poll() is None:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=1.0).close()
+            except urllib.error.HTTPError:
+                pass  # an HTTP answer all the same (e.g. a token required)
+            except OSError:
+                time.sleep(0.02)
+                continue
+            answered = time.perf_counter() - start
+            break
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            _, err = server.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            _, err = server.communicate()
+    if answered is None:
+        last = err.decode(errors="replace").strip().splitlines()[-1:] or ["no answer"]
+        return {"startup_error": last[0]}
+    return {"startup_s": round(answered, 2)}
 
 
 def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, float]:
@@ -183,12 +253,18 @@ def run_bench(
     figures: dict[str, float | int | str] = {}
     if "generator" in sections:
         figures.update(bench_generator(model, quick=quick))
+        figures.update(bench_jit_compile())
+        figures.update(bench_startup(model.name))
     if "sim" in sections:
         figures.update(bench_simulation(model, quick=quick))
     if "serial" in sections:
-        from gaitlab.backends.serial_bench import bench_serial
+        from gaitlab.serial.bench import bench_framing, bench_serial, check_device_seconds
+        from gaitlab.serial.firmware_bench import bench_serial_c
 
         figures.update(bench_serial(quick))
+        figures.update(bench_serial_c(model, quick=quick))  # {} unless `make -C firmware host`
+        figures.update(check_device_seconds(model.name))
+        figures.update(bench_framing(2_000 if quick else 20_000))
     if "tune" in sections:
         from gaitlab.tune import bench_tune
 
