@@ -179,11 +179,12 @@ def test_the_bound_falls_open_loop_and_stays_up_with_posture_feedback(a1):
 
 @pytest.mark.slow
 def test_heading_hold_keeps_a_20_s_walk_on_course(a1):
+    """The heading never strays 3 deg from the start. (Open loop the walk drifts 3-6 deg over
+    20 s, but how much is chaotic: rounding at 1e-15 rad changes it, so it is not asserted.)"""
     walk_params = PresetLibrary().load("walk").params
-    open_loop = walk(a1, walk_params, 20.0)
     held = walk(a1, walk_params.replace(**BALANCE_GAINS), 20.0)
-    drift = [math.degrees(abs(r.rpy[-1, 2] - r.rpy[0, 2])) for r in (open_loop, held)]
-    assert drift[0] > 5.0 and drift[1] < 5.0
+    deviation = np.degrees(np.abs(held.rpy[:, 2] - held.rpy[0, 2]))
+    assert deviation.max() < 3.0
 
 
 def test_experiment_balance_on_records_the_feedback_and_its_gains(tmp_path):

@@ -33,7 +33,6 @@ import dataclasses
 import enum
 import logging
 import math
-import os
 import queue
 import sys
 import threading
@@ -53,6 +52,7 @@ from gaitlab.core.feedback import (
 )
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError, ParameterError
+from gaitlab.realtime import raise_thread_priority
 from gaitlab.robot.generator import GaitGenerator, GaitSample, PreparedParams
 
 __all__ = ["FALL_MAX_TILT", "FALL_MIN_HEIGHT_FRACTION", "RunMode", "Runner", "RunnerSnapshot"]
@@ -131,6 +131,9 @@ class RunnerSnapshot:
     """The last error the loop caught (it keeps running), or None."""
     feedback: FeedbackOutput | None = None
     """What the posture and heading feedback did this tick, or None while it is off."""
+    path_length: float = 0.0
+    """Length of the path the base walked since the last reset, in the ground plane [m]
+    (:attr:`distance` is the straight line from the start)."""
 
     @property
     def distance(self) -> float:
@@ -320,6 +323,9 @@ class Runner:
         self._crouch_height = crouch
         q0 = self._stance_pose(crouch)
         state = self.backend.reset(q0, base_height=crouch)
+        self._history.clear()  # a plot after Reset shows the new run only
+        self._path_length = 0.0
+        self._last_xy = (float(state.base_position[0]), float(state.base_position[1]))
         if not self.backend.teleports:
             # Hardware cannot be placed: every motion starts from where the robot is.
             q0 = state.q
@@ -434,7 +440,6 @@ class Runner:
                 self._update_feedback()
             sample = self.generator.step()
             q = self._safe_target(sample)
-            self._history.append((sample.t, sample.phase[0]))
             if self._ramp == 0.0 and self._ramp_target == 0.0:
                 self._mode = RunMode.PAUSED
                 self._held = q
@@ -443,6 +448,12 @@ class Runner:
             if self._mode == RunMode.PAUSED:
                 q = self._paused_target()
         state = self.backend.step(q)
+        if sample is not None:
+            # Backend time, the status line's t: plots and the status agree.
+            self._history.append((state.t, sample.phase[0]))
+        x, y = float(state.base_position[0]), float(state.base_position[1])
+        self._path_length += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
+        self._last_xy = (x, y)  # floats: numpy costs more than the arithmetic here
         self._q_sent = q
         self._tick += 1
         if (
@@ -604,6 +615,7 @@ class Runner:
             fall=self._fall,
             error=error or self._command_error or self._feedback_error(),
             feedback=self._feedback,
+            path_length=self._path_length,
         )
         self._latest = snap
         if self.on_tick is not None:
@@ -650,20 +662,7 @@ class Runner:
         where allowed (root or CAP_SYS_NICE; ``GAITLAB_RT=0`` turns it off), else a lower
         niceness, else nothing. Measured with a software-rendered browser on the same 2 cores:
         overruns 6-9 % at normal priority, 2-3 % with SCHED_FIFO."""
-        if hasattr(os, "sched_setscheduler") and os.environ.get("GAITLAB_RT", "1") != "0":
-            try:
-                # Linux: pid 0 is the calling thread. A modest real-time priority preempts
-                # ordinary processes; the loop sleeps most of each period, so it cannot starve
-                # the machine (it uses about a tenth of one core).
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(CONTROL_RT_PRIORITY))
-                return
-            except (OSError, AttributeError):
-                pass
-        if not hasattr(os, "setpriority"):
-            return
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), CONTROL_NICENESS)
-        except OSError:
+        if raise_thread_priority(CONTROL_RT_PRIORITY, CONTROL_NICENESS) == "none":
             log.debug("control thread priority unchanged (no permission)")
 
     def _realtime_loop(self) -> None:

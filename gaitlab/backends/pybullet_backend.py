@@ -51,6 +51,8 @@ from typing import Any
 import numpy as np
 
 from gaitlab.backends.base import Backend, BackendError, RobotState
+from gaitlab.core.jit import ensure_compiled
+from gaitlab.core.kernels import point_velocities
 from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
 from gaitlab.robot.model import RobotModel
 
@@ -504,6 +506,7 @@ class PyBulletBackend(Backend):
             computeForwardKinematics=1,
             physicsClientId=cid,
         )
+        ensure_compiled()  # the foot velocity kernel
         self._foot_offset = np.asarray(model.chains.foot_offset, dtype=float)
         self._foot_drop = np.outer(np.asarray(model.foot_radius, dtype=float), (0.0, 0.0, 1.0))
 
@@ -646,11 +649,15 @@ class PyBulletBackend(Backend):
         rx, ry, rz = (a - b for a, b in zip(position, com_position, strict=True))
         velocity = (vx + wy * rz - wz * ry, vy + wz * rx - wx * rz, vz + wx * ry - wy * rx)
 
-        joints = self._get_joint_states()
-        shape = (NUM_LEGS, JOINTS_PER_LEG)
-        q = np.array([joint[_JOINT_POSITION] for joint in joints]).reshape(shape)
-        qd = np.array([joint[_JOINT_VELOCITY] for joint in joints]).reshape(shape)
-        tau = np.array([joint[_JOINT_MOTOR_TORQUE] for joint in joints]).reshape(shape)
+        # One array for the three joint readings (one conversion instead of three); the
+        # transposed reshape copies it into three contiguous (4, 3) blocks.
+        joints = np.array(
+            [
+                (joint[_JOINT_POSITION], joint[_JOINT_VELOCITY], joint[_JOINT_MOTOR_TORQUE])
+                for joint in self._get_joint_states()
+            ]
+        )
+        q, qd, tau = joints.T.reshape(3, NUM_LEGS, JOINTS_PER_LEG)
 
         x, y, z, w = orientation
         foot_contact = np.zeros(NUM_LEGS, dtype=bool)
@@ -696,18 +703,19 @@ class PyBulletBackend(Backend):
         (shank frame + foot_offset) lowered by the foot radius along world z. A rolling foot
         then shows no slip even though its centre moves.
         """
-        states = self._get_shank_states()
-        com = np.array([s[_LINK_COM_POSITION] for s in states])
-        frame = np.array([s[_LINK_FRAME_POSITION] for s in states])
-        v_com = np.array([s[_LINK_LINEAR_VELOCITY] for s in states])
-        omega = np.array([s[_LINK_ANGULAR_VELOCITY] for s in states])
-        x, y, z, w = np.array([s[_LINK_FRAME_ORIENTATION] for s in states]).T
-        f = self._foot_offset
-        # R(q) f for each leg's unit quaternion, written out (no per-leg matrices).
-        uv = np.stack(
-            [y * f[:, 2] - z * f[:, 1], z * f[:, 0] - x * f[:, 2], x * f[:, 1] - y * f[:, 0]], 1
+        # One (4, 16) array per tick (LINK_* columns of gaitlab.core.kernels), then one kernel
+        # call: the numpy version (two np.cross, two np.stack, five conversions) cost more
+        # than the PyBullet calls themselves.
+        links = np.array(
+            [
+                s[_LINK_COM_POSITION]
+                + s[_LINK_FRAME_POSITION]
+                + s[_LINK_FRAME_ORIENTATION]
+                + s[_LINK_LINEAR_VELOCITY]
+                + s[_LINK_ANGULAR_VELOCITY]
+                for s in self._get_shank_states()
+            ]
         )
-        qv = np.stack([x, y, z], 1)
-        rotated = f + 2.0 * (w[:, None] * uv + np.cross(qv, uv))
-        point = frame + rotated - self._foot_drop
-        return v_com + np.cross(omega, point - com)
+        velocity = np.empty((NUM_LEGS, 3))
+        point_velocities(links, self._foot_offset, self._foot_drop, velocity)
+        return velocity

@@ -51,6 +51,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaitlab.core import kernels
+from gaitlab.core.jit import ensure_compiled
+from gaitlab.core.kernels import (
+    MAX_RADIAL_RATE_PER_SUBSTEP,
+    MAX_SWITCH_JUMP_PER_SUBSTEP,
+    MAX_TURN_PER_SUBSTEP,
+)
 from gaitlab.core.legs import NUM_LEGS
 from gaitlab.errors import ParameterError
 
@@ -62,15 +69,6 @@ __all__ = [
     "HopfNetwork",
     "wrap_angle",
 ]
-
-MAX_SWITCH_JUMP_PER_SUBSTEP = 0.045
-"""Largest jump of the rotation at the stance/swing switch per substep, |β-1| ω_sw h [rad]."""
-
-MAX_TURN_PER_SUBSTEP = 0.3
-"""Largest oscillator rotation in one RK4 substep [rad]."""
-
-MAX_RADIAL_RATE_PER_SUBSTEP = 1.0
-"""Largest |λ h| of the radial mode in one RK4 substep (RK4 is stable up to 2.78)."""
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -120,6 +118,9 @@ class CPGCoefficients:
     """Largest α max(μ, 1) in the batch [1/s], for the radial stiffness bound."""
     max_alpha: float
     """Largest α in the batch [1/s]."""
+    table: np.ndarray
+    """(N, 24) the same coefficients packed for the compiled kernels (:mod:`gaitlab.core.kernels`,
+    columns ``CPG_*``), read-only."""
 
     @classmethod
     def from_params(
@@ -167,34 +168,40 @@ class CPGCoefficients:
         if not np.all(np.isfinite(phi)):
             raise ParameterError("phase_offsets: values must be finite")
         u = np.exp(1j * phi)
+        table = np.empty((n, kernels.CPG_COLUMNS))
+        table[:, kernels.CPG_LIN_RE] = (al * m)[:, 0]
+        table[:, kernels.CPG_LIN_IM] = (w * (1.0 + b) / 2.0)[:, 0]
+        table[:, kernels.CPG_ALPHA] = al[:, 0]
+        table[:, kernels.CPG_HALF_SPAN] = (w * (b - 1.0) / 2.0)[:, 0]
+        table[:, kernels.CPG_HALF_A] = sharp[:, 0] / 2.0
+        table[:, kernels.CPG_TURN_RATE] = (w * np.maximum(b, 1.0))[:, 0]
+        table[:, kernels.CPG_SWITCH_JUMP] = (w * np.abs(b - 1.0))[:, 0]
+        table[:, kernels.CPG_ALPHA_MU] = (al * np.maximum(m, 1.0))[:, 0]
+        eta_u = e * u
+        table[:, kernels.CPG_ETA_U_RE : kernels.CPG_ETA_U_RE + NUM_LEGS] = eta_u.real
+        table[:, kernels.CPG_ETA_U_IM : kernels.CPG_ETA_U_IM + NUM_LEGS] = eta_u.imag
+        table[:, kernels.CPG_U_CONJ_RE : kernels.CPG_U_CONJ_RE + NUM_LEGS] = u.real
+        table[:, kernels.CPG_U_CONJ_IM : kernels.CPG_U_CONJ_IM + NUM_LEGS] = -u.imag
+        table.setflags(write=False)
         coeffs = cls(
             num_robots=n,
             linear=al * m + 1j * w * (1.0 + b) / 2.0,
             alpha=al,
             j_omega_half_span=1j * w * (b - 1.0) / 2.0,
             half_a=sharp / 2.0,
-            eta_u=e * u,
+            eta_u=eta_u,
             u_conj=np.conj(u),
             max_turn_rate=float(np.max(w * np.maximum(b, 1.0))),
             max_switch_jump=float(np.max(w * np.abs(b - 1.0))),
             max_alpha_mu=float(np.max(al * np.maximum(m, 1.0))),
             max_alpha=float(np.max(al)),
+            table=table,
         )
         for arr in (coeffs.linear, coeffs.alpha, coeffs.j_omega_half_span, coeffs.half_a):
             arr.setflags(write=False)
         coeffs.eta_u.setflags(write=False)
         coeffs.u_conj.setflags(write=False)
         return coeffs
-
-    def derivative(self, z: np.ndarray) -> np.ndarray:
-        """dz/dt of eqs. 1-4 for the state z, shape (N, 4) complex."""
-        y = z.imag
-        radius_sq = (z * z.conj()).real
-        rate = (
-            self.linear - self.alpha * radius_sq + self.j_omega_half_span * np.tanh(self.half_a * y)
-        )
-        coupling = (self.u_conj * z).sum(axis=1, keepdims=True)
-        return rate * z + self.eta_u * coupling
 
 
 class HopfNetwork:
@@ -212,6 +219,7 @@ class HopfNetwork:
             raise ParameterError(f"state: expected shape (N, 4), got {z.shape}")
         if not np.all(np.isfinite(z)) or np.any(z == 0):
             raise ParameterError("state: every oscillator needs a finite, non-zero state")
+        ensure_compiled()
         self._z = z
         self.last_substeps = 0
         """Number of RK4 substeps the last :meth:`step` used."""
@@ -258,15 +266,7 @@ class HopfNetwork:
 
     def substeps_for(self, dt: float, coeffs: CPGCoefficients) -> int:
         """Number of RK4 substeps :meth:`step` uses for a step of ``dt`` seconds."""
-        z = self._z
-        r2_max = float(np.max((z * z.conj()).real))
-        radial = 2.0 * max(coeffs.max_alpha_mu, coeffs.max_alpha * r2_max)
-        n = max(
-            coeffs.max_switch_jump * dt / MAX_SWITCH_JUMP_PER_SUBSTEP,
-            coeffs.max_turn_rate * dt / MAX_TURN_PER_SUBSTEP,
-            radial * dt / MAX_RADIAL_RATE_PER_SUBSTEP,
-        )
-        return max(1, math.ceil(n - 1e-9))
+        return int(kernels.cpg_substeps(self._z, coeffs.table, float(dt)))
 
     def step(self, dt: float, coeffs: CPGCoefficients) -> np.ndarray:
         """Advance by ``dt`` seconds with the given coefficients; return the new phases (N, 4)."""
@@ -277,17 +277,15 @@ class HopfNetwork:
                 f"coefficients are for {coeffs.num_robots} robots, "
                 f"the network has {self.num_robots}"
             )
-        n = self.substeps_for(dt, coeffs)
-        h = dt / n
-        h2, h6 = h / 2.0, h / 6.0
-        f = coeffs.derivative
-        z = self._z
-        for _ in range(n):
-            k1 = f(z)
-            k2 = f(z + h2 * k1)
-            k3 = f(z + h2 * k2)
-            k4 = f(z + h * k3)
-            z = z + h6 * (k1 + 2.0 * (k2 + k3) + k4)
-        self._z = z
+        dt = float(dt)
+        n = int(kernels.cpg_substeps(self._z, coeffs.table, dt))
+        phase = np.empty(self._z.shape)
+        kernels.cpg_step(self._z, coeffs.table, dt, n, phase)
         self.last_substeps = n
-        return np.arctan2(z.imag, z.real)
+        return phase
+
+    def advance_state(self) -> np.ndarray:
+        """The state array itself, complex (N, 4), for a kernel that advances it in place (the
+        gait generator's fused tick). Not a copy: callers outside the generator use
+        :attr:`state`."""
+        return self._z

@@ -38,6 +38,9 @@ from functools import cached_property
 
 import numpy as np
 
+from gaitlab.core import ik_kernels as kernels
+from gaitlab.core.ik_kernels import REACH_TOLERANCE
+from gaitlab.core.jit import ensure_compiled
 from gaitlab.core.legs import IS_FRONT, JOINTS_PER_LEG, LEG_NAMES, NUM_LEGS
 from gaitlab.errors import KinematicsError
 
@@ -62,8 +65,6 @@ __all__ = [
 JOINT_LABELS: tuple[str, str, str] = ("abduction", "hip", "knee")
 """Human-readable names of the three joints of a leg, used in messages."""
 
-REACH_TOLERANCE = 1e-6
-"""A target counts as reachable when the solved foot lies closer than this to it [m]."""
 
 KNEE_BACKWARD = -1
 """Knee bend: the knee lies behind the line from the hip pitch joint to the foot (A1, Aliengo)."""
@@ -74,7 +75,6 @@ KNEE_FORWARD = 1
 _LAYOUT_TOL = 1e-9
 _TWO_PI = 2.0 * math.pi
 _INV_TWO_PI = 1.0 / _TWO_PI
-_CHUNK_ROBOTS = 2048  # (4, 2048) float temporaries = 64 kB, below glibc's 128 kB mmap threshold
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
@@ -631,8 +631,8 @@ class ClosedFormLegIK(LegIKSolver):
     can be slightly closer (a few mm for a target 0.2 m out of reach; :class:`NumericLegIK`
     finds it). The result is flagged ``reachable=False`` with its true residual; q stays finite.
 
-    Speed: one code path for one robot and for batches (one robot is B = 1): leg-major (4, B)
-    arrays, in blocks of ``_CHUNK_ROBOTS`` robots for large batches.
+    Speed: the arithmetic runs in the compiled kernel :func:`gaitlab.core.kernels.ik_solve` (and
+    fused into the generator's tick), one code path for one robot and for batches.
     """
 
     def __init__(self, chains: LegChains, *, stance: np.ndarray | None = None) -> None:
@@ -665,49 +665,55 @@ class ClosedFormLegIK(LegIKSolver):
         d = t[:, 1, 1] + t[:, 2, 1] + f[:, 1]
         q2_base = s2 * (psi_b - psi_a)
 
-        # Everything that depends on the geometry only, leg-major: the work arrays of
-        # _solve_candidate have shape (4, B), so these (4, 1) constants broadcast along the long
-        # batch axis (numpy's inner loop then runs over B, not over 4 legs) and match the work
-        # arrays exactly for a single robot. Arrays rather than Python floats also spare the
-        # scalar conversion on every call.
-        def column(values: np.ndarray | float) -> np.ndarray:
-            return np.ascontiguousarray(np.broadcast_to(values, (NUM_LEGS,))).reshape(-1, 1)
-
-        self._t0 = np.ascontiguousarray(t[:, 0].T[:, :, None])  # (3, 4, 1)
-        self._t1x, self._t1z = column(t[:, 1, 0]), column(t[:, 1, 2])
-        self._d, self._d2, self._abs_d = column(d), column(d * d), column(np.abs(d))
-        self._s0, self._minus_s1, self._s2 = column(s0), column(-s1), column(s2)
-        self._s1_psi_a, self._q2_base = column(s1 * psi_a), column(q2_base)
-        self._thigh, self._shank = column(thigh), column(shank)
-        self._len_sum2 = column(thigh**2 + shank**2)
-        self._len_prod2 = column(2.0 * thigh * shank)
-        self._inv_len_prod2 = 1.0 / self._len_prod2
-        self._zero, self._one, self._minus_one = column(0.0), column(1.0), column(-1.0)
-        self._tiny = column(1e-300)
-        # (3, 4, 1) for the (3, 4, B) joint array.
-        self._centre_t = np.ascontiguousarray(self._centre.T[:, :, None])
-        self._lower_t = np.ascontiguousarray(chains.lower.T[:, :, None])
-        self._upper_t = np.ascontiguousarray(chains.upper.T[:, :, None])
+        # Everything that depends on the geometry only, one row per leg, for the kernel.
+        geo = np.empty((NUM_LEGS, kernels.IK_COLUMNS))
+        geo[:, kernels.IK_T0 : kernels.IK_T0 + 3] = t[:, 0]
+        geo[:, kernels.IK_T1X], geo[:, kernels.IK_T1Z] = t[:, 1, 0], t[:, 1, 2]
+        geo[:, kernels.IK_D], geo[:, kernels.IK_D2], geo[:, kernels.IK_ABS_D] = d, d * d, abs(d)
+        geo[:, kernels.IK_S0], geo[:, kernels.IK_MINUS_S1] = s0, -s1
+        geo[:, kernels.IK_S1_PSI_A], geo[:, kernels.IK_Q2_BASE] = s1 * psi_a, q2_base
+        geo[:, kernels.IK_THIGH], geo[:, kernels.IK_SHANK] = thigh, shank
+        geo[:, kernels.IK_LEN_SUM2] = thigh**2 + shank**2
+        geo[:, kernels.IK_LEN_PROD2] = 2.0 * thigh * shank
+        geo[:, kernels.IK_INV_LEN_PROD2] = 1.0 / (2.0 * thigh * shank)
+        geo[:, kernels.IK_CENTRE : kernels.IK_CENTRE + 3] = self._centre
+        geo[:, kernels.IK_LOWER : kernels.IK_LOWER + 3] = chains.lower
+        geo[:, kernels.IK_UPPER : kernels.IK_UPPER + 3] = chains.upper
+        self._geometry = _frozen(geo)
 
         # The knee branch, once: per leg sigma = the bend; its signs (s2 sigma, -s1 sigma) are
         # those of alpha in q2 and gamma in q1.
         self._s1, self._s2 = s1, s2
+        ensure_compiled()
         stances = _check_stance(stance, chains)
         ok = np.zeros((len(stances), NUM_LEGS, 2), dtype=bool)
         for column_index, bend in enumerate((KNEE_BACKWARD, KNEE_FORWARD)):
             signs = self._branch_signs(np.full(NUM_LEGS, float(bend)))
-            for below in (True, False):
-                _, within, residual = self._solve_candidate(stances, below, signs)
+            for candidate in (1, -1):  # foot below, then above the abduction axis
+                _, within, residual = self._run(stances, signs, candidate)
                 ok[..., column_index] |= within & (residual < REACH_TOLERANCE)
         self._knee_bends = _frozen(choose_knee_bends(_first_feasible(ok)[1]))
         self._signs = self._branch_signs(self._knee_bends.astype(float))
 
-    def _branch_signs(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(4, 1) columns s2 sigma and -s1 sigma for a knee branch sigma per leg, shape (4,)."""
-        return (
-            np.ascontiguousarray(self._s2 * sigma).reshape(-1, 1),
-            np.ascontiguousarray(-self._s1 * sigma).reshape(-1, 1),
-        )
+    @property
+    def kernel_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(geometry, signs)`` for :func:`gaitlab.core.kernels.tick`: the (4, IK_COLUMNS)
+        geometry and the (2, 4) knee and hip signs of the chosen knee branches; read-only."""
+        return self._geometry, self._signs
+
+    def _branch_signs(self, sigma: np.ndarray) -> np.ndarray:
+        """(2, 4): rows s2 sigma and -s1 sigma for a knee branch sigma per leg, shape (4,)."""
+        return _frozen(np.stack([self._s2 * sigma, -self._s1 * sigma]))
+
+    def _run(
+        self, flat: np.ndarray, signs: np.ndarray, candidate: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The kernel on targets (B, 4, 3): ``(q, within_limits, residual)``."""
+        q = np.empty(flat.shape)
+        within = np.empty(flat.shape[:-1], dtype=bool)
+        residual = np.empty(flat.shape[:-1])
+        kernels.ik_solve(flat, self._geometry, signs, candidate, q, within, residual)
+        return q, within, residual
 
     def solve(self, targets: np.ndarray, q_seed: np.ndarray | None = None) -> IKResult:
         """Closed-form solution; ``q_seed`` is ignored. See the class docstring."""
@@ -715,19 +721,9 @@ class ClosedFormLegIK(LegIKSolver):
         shape = targets.shape
         if shape[-2:] != (NUM_LEGS, 3):
             raise KinematicsError(f"targets must have shape (..., 4, 3), got {shape}")
-        flat = targets.reshape(-1, NUM_LEGS, 3)
-        if len(flat) <= _CHUNK_ROBOTS:
-            _check_targets(flat)
-            q, within, residual = self._solve_block(flat)
-        else:
-            _check_targets(flat)
-            # Blocks of _CHUNK_ROBOTS keep the ~40 temporaries small and cached.
-            q = np.empty(flat.shape)
-            within = np.empty(flat.shape[:-1], dtype=bool)
-            residual = np.empty(flat.shape[:-1])
-            for start in range(0, len(flat), _CHUNK_ROBOTS):
-                block = slice(start, start + _CHUNK_ROBOTS)
-                q[block], within[block], residual[block] = self._solve_block(flat[block])
+        flat = np.ascontiguousarray(targets.reshape(-1, NUM_LEGS, 3))
+        _check_targets(flat)
+        q, within, residual = self._run(flat, self._signs, 0)
         return IKResult(
             q=q.reshape(shape),
             reachable=(residual < REACH_TOLERANCE).reshape(shape[:-1]),
@@ -736,92 +732,6 @@ class ClosedFormLegIK(LegIKSolver):
             targets=targets,
             chains=self._chains,
         )
-
-    def _solve_block(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Foot below, else above, on each leg's knee branch, for targets (B, 4, 3)."""
-        q, within, residual = self._solve_candidate(targets, True, self._signs)
-        if within.all():
-            return q, within, residual
-        # Only the robots with a leg outside its limits try the foot above the abduction axis.
-        rows = np.flatnonzero(~within.all(axis=1))
-        q_c, within_c, residual_c = self._solve_candidate(targets[rows], False, self._signs)
-        take = within_c & ~within[rows]
-        q[rows] = np.where(take[..., None], q_c, q[rows])
-        residual[rows] = np.where(take, residual_c, residual[rows])
-        within[rows] |= take
-        return q, within, residual
-
-    def _solve_candidate(
-        self, targets: np.ndarray, below: bool, signs: tuple[np.ndarray, np.ndarray]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One branch for targets (B, 4, 3): foot below/above the abduction axis, knee branch
-        given by ``signs`` (:meth:`_branch_signs`).
-
-        Works leg-major on contiguous (4, B) arrays (and a (3, 4, B) joint array): per-leg
-        constants then broadcast along the long axis, which is several times faster for big
-        batches than broadcasting over a short last axis of 4 legs.
-
-        Returns ``(q, within_limits, residual)`` of shapes (B, 4, 3), (B, 4), (B, 4).
-        """
-        rx, ry, rz = np.subtract(targets.transpose(2, 1, 0), self._t0, order="C")
-        ryz2 = ry * ry
-        ryz2 += rz * rz
-        vz = np.maximum(ryz2 - self._d2, self._zero)
-        np.sqrt(vz, out=vz)
-        if below:
-            np.negative(vz, out=vz)
-        joints = np.empty((JOINTS_PER_LEG,) + rx.shape)
-        # q0 = s0 (angle of r_yz - angle of (d, v_z)); wrapped below.
-        np.subtract(np.arctan2(rz, ry), np.arctan2(vz, self._d), out=joints[0])
-        joints[0] *= self._s0
-        wx = rx - self._t1x
-        wz = vz - self._t1z
-        dist2 = wx * wx
-        dist2 += wz * wz
-        cos_knee = (dist2 - self._len_sum2) * self._inv_len_prod2
-        np.maximum(cos_knee, self._minus_one, out=cos_knee)
-        np.minimum(cos_knee, self._one, out=cos_knee)
-        # |u|: hip-pitch-to-foot distance the thigh and shank span at this knee angle (kept
-        # off 0 so that the angle below stays finite for a target on the hip pitch axis).
-        span = self._len_prod2 * cos_knee
-        span += self._len_sum2
-        np.maximum(span, self._tiny, out=span)
-        np.sqrt(span, out=span)
-        knee_sign, hip_sign = signs
-        # q2 = s2 (psi_b - psi_a + sigma alpha), alpha = acos(cos_knee) in [0, pi].
-        np.multiply(np.arccos(cos_knee), knee_sign, out=joints[2])
-        joints[2] += self._q2_base
-        # q1 = s1 (psi_a - psi_w - sigma gamma), gamma = angle between thigh and hip-foot line.
-        cos_gamma = self._shank * cos_knee
-        cos_gamma += self._thigh
-        cos_gamma /= span
-        np.minimum(cos_gamma, self._one, out=cos_gamma)
-        np.maximum(cos_gamma, self._minus_one, out=cos_gamma)
-        np.multiply(np.arctan2(wz, wx), self._minus_s1, out=joints[1])
-        joints[1] += hip_sign * np.arccos(cos_gamma)
-        joints[1] += self._s1_psi_a
-        # Shift by whole turns to within pi of each range centre, then check the limits.
-        joints -= self._centre_t
-        turns = joints * _INV_TWO_PI
-        np.rint(turns, out=turns)
-        turns *= _TWO_PI
-        joints -= turns
-        joints += self._centre_t
-        ok = joints >= self._lower_t
-        ok &= joints <= self._upper_t
-        within = ok[0] & ok[1] & ok[2]
-        # Distance to the target: the lateral gap (inside the abduction cylinder) and the
-        # sagittal gap (|w| beyond what thigh and shank can span), squared and summed.
-        lateral = np.sqrt(ryz2)
-        np.subtract(self._abs_d, lateral, out=lateral)
-        np.maximum(lateral, self._zero, out=lateral)
-        lateral *= lateral
-        sagittal = np.sqrt(dist2)
-        sagittal -= span
-        sagittal *= sagittal
-        lateral += sagittal
-        np.sqrt(lateral, out=lateral)
-        return np.ascontiguousarray(joints.transpose(2, 1, 0)), within.T, lateral.T
 
 
 class NumericLegIK(LegIKSolver):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -31,6 +32,7 @@ __all__ = [
     "GaitParams",
     "ParamSpec",
     "params_from_display",
+    "parse_number",
     "apply_assignments",
     "parse_assignment",
 ]
@@ -177,16 +179,12 @@ class ParamSpec:
         """Parse a command-line string in display units into an SI value (validated)."""
         text = text.strip()
         if self.kind == "float":
-            try:
-                v = float(text)
-            except ValueError:
-                raise ParameterError(f"{self.name}: {text!r} is not a number") from None
-            return self.check(self.from_display(v))
+            return self.check(self.from_display(parse_number(text, self.name)))
         if self.kind == "offsets":
             parts = text.replace(",", " ").split()
             try:
-                values = tuple(float(p) for p in parts)
-            except ValueError:
+                values = tuple(parse_number(p, self.name) for p in parts)
+            except ParameterError:
                 raise ParameterError(f"{self.name}: {text!r} is not four numbers") from None
             return self.check(self.from_display(_check_offsets_shape(self, values)))
         if self.kind == "int":
@@ -456,6 +454,30 @@ def _check_offsets_shape(spec: ParamSpec, value: Any) -> tuple[float, ...]:
         _check_number(spec, v)
         out.append(float(v))
     return tuple(out)
+
+
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+"""Exactly one decimal number: digits, an optional point and exponent (no ``_``, no ``inf``)."""
+
+
+def parse_number(text: str, name: str) -> float:
+    """``text`` as exactly one finite decimal number, or an error naming ``name``.
+
+    Stricter than ``float()``, which also takes ``1_000``, ``inf`` and ``nan``: a value a person
+    typed is either read exactly as written or refused (``0.1.2``, ``abc``, ``1e9x``).
+
+    Raises:
+        ParameterError: ``text`` is not exactly one finite number.
+    """
+    stripped = text.strip()
+    if not _NUMBER.fullmatch(stripped):
+        if not stripped:
+            raise ParameterError(f"{name}: nothing typed (write a number like 0.25 or 1e-3)")
+        raise ParameterError(f"{name}: {stripped!r} is not a number (write it like 0.25 or 1e-3)")
+    value = float(stripped)
+    if not math.isfinite(value):
+        raise ParameterError(f"{name}: {stripped} is too large to be a number here")
+    return value
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:

@@ -57,6 +57,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaitlab.core import kernels
+from gaitlab.core.jit import ensure_compiled
 from gaitlab.core.legs import IS_FRONT, IS_LEFT, NUM_LEGS
 from gaitlab.errors import ParameterError
 
@@ -200,6 +202,9 @@ class FootTrajectory:
     """(N, 1): S_H [m]."""
     p_idle: np.ndarray
     """(N, 4, 3): neutral foot positions in the body frame [m] (eq. 16)."""
+    table: np.ndarray
+    """(N, 25): the same, packed for the compiled kernels (:mod:`gaitlab.core.kernels`, columns
+    ``MAP_*``), read-only."""
 
     @classmethod
     def from_params(
@@ -235,21 +240,30 @@ class FootTrajectory:
         vectors = stride_vectors(
             sl[:, 0], direction, turn_radius, turn_direction, feet=idle, num_robots=n
         )
-        for arr in (vectors, sh, idle):
+        table = np.empty((n, kernels.MAP_COLUMNS))
+        table[:, kernels.MAP_STRIDE : kernels.MAP_STRIDE + 3 * NUM_LEGS] = vectors.reshape(n, -1)
+        table[:, kernels.MAP_P_IDLE : kernels.MAP_P_IDLE + 3 * NUM_LEGS] = idle.reshape(n, -1)
+        table[:, kernels.MAP_HEIGHT] = sh[:, 0]
+        for arr in (vectors, sh, idle, table):
             arr.setflags(write=False)
-        return cls(num_robots=n, stride_vectors=vectors, stride_height=sh, p_idle=idle)
+        ensure_compiled()
+        return cls(num_robots=n, stride_vectors=vectors, stride_height=sh, p_idle=idle, table=table)
 
     def feet(self, phase: np.ndarray, amplitude: np.ndarray | float = 1.0) -> np.ndarray:
         """Foot positions [m] in the body frame, shape (N, 4, 3), for phases (N, 4) [rad].
 
         ``amplitude`` (scalar or (N, 1), in [0, 1]) scales the whole stride, length and
         height: 0 holds every foot at P_idle, so a gait can start from and stop at a standing
-        pose without a jump.
+        pose without a jump. For one robot (N = 1) ``phase`` may have any number of rows B
+        (a cycle preview): the result then has B rows.
         """
-        x0, z0 = base_stride(phase)
-        if not (isinstance(amplitude, float) and amplitude == 1.0):
-            x0 = x0 * amplitude
-            z0 = z0 * amplitude
-        feet = x0[..., None] * self.stride_vectors + self.p_idle
-        feet[..., 2] += self.stride_height * z0
+        phase = np.ascontiguousarray(phase, dtype=float)
+        rows = len(phase)
+        if phase.ndim != 2 or phase.shape[1] != NUM_LEGS:
+            raise ParameterError(f"phase: expected shape (N, 4), got {phase.shape}")
+        if self.num_robots != 1 and rows != self.num_robots:
+            raise ParameterError(f"phase: expected {self.num_robots} rows, got {rows}")
+        amp = np.ascontiguousarray(np.broadcast_to(amplitude, (rows, 1))[:, 0], dtype=float)
+        feet = np.empty((rows, NUM_LEGS, 3))
+        kernels.map_feet(phase, self.table, amp, feet)
         return feet

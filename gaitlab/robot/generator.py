@@ -1,8 +1,11 @@
 """The gait generator: CPG network -> mapping function -> leg IK, for one robot model.
 
-This is the paper's Fig. 2 as one object. It owns the oscillator state, the current parameters
-(one :class:`GaitParams` per robot) and the last joint solution (the warm start of a numerical
-IK). A batch of N robots shares one robot model; each robot has its own parameters.
+This is the paper's Fig. 2 as one object. A tick is one call of the compiled kernel
+:func:`gaitlab.core.kernels.tick` (CPG, mapping and, for the standard leg layout, the closed-form
+IK, fused), for one robot or a batch alike; a robot with another layout gets its joint angles
+from the numeric solver (numpy) after the kernel. It owns the oscillator state, the current
+parameters (one :class:`GaitParams` per robot) and the last joint solution (the warm start of a
+numerical IK). A batch of N robots shares one robot model; each robot has its own parameters.
 
 Parameter changes are atomic: :meth:`GaitGenerator.set_params` validates and precomputes
 everything first and swaps it in only when all of it succeeded, so a bad value changes nothing.
@@ -22,9 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaitlab.core import ik_kernels, kernels
 from gaitlab.core.cpg import CPGCoefficients, HopfNetwork
 from gaitlab.core.feedback import FootCorrection
 from gaitlab.core.gaits import gait_offsets
+from gaitlab.core.kinematics import ClosedFormLegIK
 from gaitlab.core.legs import NUM_LEGS
 from gaitlab.core.params import GaitParams
 from gaitlab.core.trajectory import FootTrajectory
@@ -125,7 +130,17 @@ class GaitGenerator:
         self._network = self._initial_network(initial, seed)
         self._q: np.ndarray | None = None
         self._amplitude: np.ndarray | float = 1.0
+        self._amplitude_column = np.ones(self.num_robots)
         self._correction: FootCorrection | None = None
+        self._no_correction = np.zeros((self.num_robots, kernels.CORR_COLUMNS))
+        self._correction_table = self._no_correction
+        ik = model.ik
+        self._fused_ik = isinstance(ik, ClosedFormLegIK)
+        if isinstance(ik, ClosedFormLegIK):
+            self._ik_geometry, self._ik_signs = ik.kernel_tables
+        else:  # the numeric solver runs after the kernel; these are not read
+            self._ik_geometry = np.zeros((NUM_LEGS, ik_kernels.IK_COLUMNS))
+            self._ik_signs = np.zeros((2, NUM_LEGS))
 
     # -- parameters -------------------------------------------------------------------------
 
@@ -223,12 +238,14 @@ class GaitGenerator:
             if not 0.0 <= scalar <= 1.0:
                 raise ParameterError(f"amplitude: must be in [0, 1], got {scalar}")
             self._amplitude = 1.0 if scalar == 1.0 else scalar
+            self._amplitude_column = np.full(self.num_robots, scalar)
             return
         if value.shape != (self.num_robots,) or not ((value >= 0) & (value <= 1)).all():
             raise ParameterError(
                 f"amplitude: expected values in [0, 1], shape ({self.num_robots},)"
             )
         self._amplitude = value.reshape(-1, 1).copy()
+        self._amplitude_column = np.ascontiguousarray(value, dtype=float).copy()
 
     @property
     def correction(self) -> FootCorrection | None:
@@ -252,6 +269,12 @@ class GaitGenerator:
                 f"correction: expected a FootCorrection for {self.num_robots} robot(s) or None"
             )
         self._correction = correction
+        if correction is None:
+            self._correction_table = self._no_correction
+        else:
+            self._correction_table = np.concatenate(
+                [correction.level, correction.stride_delta.reshape(self.num_robots, -1)], axis=1
+            )
 
     @property
     def t(self) -> float:
@@ -268,28 +291,51 @@ class GaitGenerator:
     def step(self, dt: float | None = None) -> GaitSample:
         """Advance by ``dt`` (default :attr:`dt`) and return the new targets."""
         dt = self.dt if dt is None else float(dt)
-        coeffs = self._coeffs
-        phase = self._network.step(dt, coeffs.cpg)
+        network = self._network
+        substeps = int(kernels.cpg_substeps(network.advance_state(), self._coeffs.cpg.table, dt))
+        network.last_substeps = substeps
         self._t += dt
-        return self._solve(phase, coeffs)
+        return self._tick(dt, substeps)
 
     def sample(self) -> GaitSample:
         """The targets at the current state, without advancing time."""
-        return self._solve(self._network.phase, self._coeffs)
+        return self._tick(self.dt, 0)
 
-    def _solve(self, phase: np.ndarray, coeffs: PreparedParams) -> GaitSample:
-        feet = coeffs.trajectory.feet(phase, self._amplitude)
-        if self._correction is not None:
-            feet = self._correction.apply(feet, phase, self._amplitude)
-        ik = self.model.ik.solve(feet, q_seed=self._q)
-        self._q = ik.q
+    def _tick(self, dt: float, substeps: int) -> GaitSample:
+        """The fused kernel: ``substeps`` RK4 substeps of the CPG over ``dt`` (0: none), then
+        mapping, feedback correction and IK."""
+        coeffs = self._coeffs
+        correction = self._correction
+        n = self.num_robots
+        out = np.empty((n, NUM_LEGS, kernels.OUT_COLUMNS))
+        flags = np.empty((n, NUM_LEGS, 2), dtype=bool)
+        kernels.tick(
+            self._network.advance_state(),
+            coeffs.cpg.table,
+            coeffs.trajectory.table,
+            self._amplitude_column,
+            self._correction_table,
+            correction is not None and correction.levels,
+            correction is not None and correction.turns,
+            self._ik_geometry,
+            self._ik_signs,
+            dt,
+            substeps,
+            self._fused_ik,
+            out,
+            flags,
+        )
+        phase = out[..., kernels.OUT_PHASE]
+        feet = out[..., kernels.OUT_FEET : kernels.OUT_FEET + 3]
+        if self._fused_ik:
+            q = out[..., kernels.OUT_Q : kernels.OUT_Q + 3]
+            within, reachable = flags[..., 0], flags[..., 1]
+        else:
+            ik = self.model.ik.solve(feet, q_seed=self._q)
+            q, within, reachable = ik.q, ik.within_limits, ik.reachable
+        self._q = q
         return GaitSample(
-            t=self._t,
-            phase=phase,
-            feet=feet,
-            q=ik.q,
-            reachable=ik.reachable,
-            within_limits=ik.within_limits,
+            t=self._t, phase=phase, feet=feet, q=q, reachable=reachable, within_limits=within
         )
 
     def preview_cycle(self, robot: int = 0, samples: int = 96) -> CyclePreview:
