@@ -1,12 +1,18 @@
 """End to end in a real headless browser (Debian chromium driven by Playwright).
 
-One app (kinematic backend) and one page for the module; rendering is paused while the tests
-touch the page (software WebGL is slow), and every wait polls the server-side state.
+One app and one page for the module (software WebGL is slow: starting a page costs about 30 s);
+rendering is paused while the tests touch the page (the status line stays live), and every wait
+polls the server-side state or the page.
+
+The backend is the kinematic one with a switch that tips the body over, so that the fall
+detection (which runs only for backends with physics) can be seen on the page.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -14,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaitlab.app.runner import Runner
+from gaitlab.app.runner import RunMode, Runner
 from gaitlab.app.web import GaitlabApp
 from gaitlab.app.web.browser import CHROMIUM, headless_page
 from gaitlab.backends.kinematic import KinematicBackend
@@ -31,19 +37,45 @@ if not os.path.exists(CHROMIUM):
 TIMEOUT_MS = 60_000
 
 
+class TippingBackend(KinematicBackend):
+    """Kinematic, but counted as physical (the runner detects falls) and able to tip over."""
+
+    has_physics = True
+    tipped = False
+
+    def _measure(self, q):
+        state = super()._measure(q)
+        if self.tipped:  # rolled 90 degrees onto its side
+            side = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
+            state = dataclasses.replace(state, base_orientation=side)
+            self._state = state
+        return state
+
+
+WATCH_FOR_FALL = """() => {
+  const seen = () => {
+    if (window.__gaitlabFallenAt === undefined && document.body.innerText.includes("fallen"))
+      window.__gaitlabFallenAt = Date.now();
+  };
+  new MutationObserver(seen).observe(document.body, {childList: true, subtree: true,
+                                                     characterData: true});
+}"""
+"""Script: record in ``window.__gaitlabFallenAt`` when the page first shows "fallen"."""
+
+
 def wait_for(condition, timeout=30.0, what="condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if condition():
             return
-        time.sleep(0.05)
+        time.sleep(0.02)
     raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     model = load_robot("a1")
-    runner = Runner(GaitGenerator(model), KinematicBackend(model))
+    runner = Runner(GaitGenerator(model), TippingBackend(model))
     library = PresetLibrary(user_dir=tmp_path_factory.mktemp("user_presets"))
     app = GaitlabApp(runner, port=0, presets=library)
     yield app
@@ -65,49 +97,84 @@ def open_tab(page, name):
     page.get_by_role("tab", name=name).click()
 
 
-def test_page_loads_and_the_robot_is_rendered(app, page, tmp_path):
+def box_input(page, handle):
+    """The <input> of a text box (viser labels it, but gives the input no id)."""
+    return page.locator(f'xpath=//label[@for="{uid(handle)}"]/ancestor::div[.//input][1]//input')
+
+
+def test_page_loads_the_robot_is_drawn_and_the_status_line_is_in_view(app, page, tmp_path):
     from PIL import Image
 
     frames = app.frames
     wait_for(lambda: app.frames > frames + 30, what="rendered frames")
+    app.pause_rendering()  # the robot stands where the last frame put it: a still page
     shot = Path(os.environ.get("GAITLAB_SHOT_DIR", tmp_path)) / "page.png"
     # Software WebGL on a loaded machine can take many seconds to draw the meshes: poll.
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + 90.0
     while True:
-        page.screenshot(path=str(shot))
+        page.screenshot(path=str(shot), timeout=2 * TIMEOUT_MS)
         pixels = np.asarray(Image.open(shot).convert("RGB"), dtype=int)
         scene = pixels[:, :850]  # left of the control panel
         dark = (scene.max(axis=-1) < 90).mean()  # the A1's dark body and legs (grid is lighter)
         if dark > 0.002 or time.monotonic() > deadline:
             break
         time.sleep(0.5)
-    app.pause_rendering()
     assert dark > 0.002, f"only {dark:.4%} dark pixels: robot not drawn?"
     assert (np.abs(np.diff(scene, axis=1)).sum(axis=-1) > 30).mean() > 0.01  # not a blank page
+    # The status line and its one button sit above the tabs, whichever tab is open.
+    open_tab(page, "Presets")
+    page.get_by_text("walking").first.wait_for()
+    assert page.locator(f'button[id="{uid(app._action_btn)}"]').inner_text() == "Pause"
+    open_tab(page, "Gait")
+    # viser's loose number box beside each slider is hidden; the strict box is shown.
+    slider = uid(app.panel.handles["stride_length"])
+    assert not page.locator(f'[id="{slider}"] ~ div input').is_visible()
+    assert box_input(page, app.panel.boxes["stride_length"]).input_value() == repr(0.06)
 
 
-def test_stride_length_slider_changes_the_server_and_the_drawn_trajectory(app, page):
+TYPED_JUNK = (
+    ("omega_sw", "1e9", "outside the allowed range"),
+    ("stride_length", "0.1.2", "is not a number"),
+    ("direction", "-1e9", "outside the allowed range"),
+    ("stride_length", "abc", "is not a number"),
+)
+"""What viser's number box misread (19, 0.12, -19, empty): typed into the strict boxes."""
+
+
+def test_typed_junk_changes_nothing_says_why_and_a_number_is_applied_exactly(app, page):
     app.pause_rendering()
-    before = app.scene.preview.feet.copy()
-    box = page.locator(f'[id="{uid(app.panel.handles["stride_length"])}"] ~ div input')
-    box.fill("0.09")
-    box.press("Enter")
-    wait_for(lambda: app.params.stride_length == pytest.approx(0.09), what="stride_length 0.09")
-    wait_for(lambda: app.runner.latest.params.stride_length == pytest.approx(0.09), what="runner")
-    after = app.scene.preview.feet
-    assert np.ptp(after[..., 0], axis=0).max() > np.ptp(before[..., 0], axis=0).max() + 0.02
+    for name, typed, why in TYPED_JUNK:
+        before = app.params
+        box = app.panel.boxes[name]
+        shown = box.value
+        field = box_input(page, box)
+        field.fill(typed)
+        wait_for(lambda b=box, t=typed: b.value == t, what="the typed text at the server")
+        field.press("Enter")
+        wait_for(lambda w=why: w in app.last_error, what=f"refusal of {typed!r}")
+        assert app.params == before and app.runner.params == before
+        wait_for(lambda f=field, v=shown: f.input_value() == v, what="the value in force shown")
+    page.get_by_text("Refused, nothing changed").first.wait_for()
+    field = box_input(page, app.panel.boxes["stride_length"])
+    field.fill("0.0925")
+    wait_for(lambda: app.panel.boxes["stride_length"].value == "0.0925", what="typed text")
+    field.press("Enter")
+    wait_for(lambda: app.params.stride_length == 0.0925, what="stride_length 0.0925")
+    wait_for(lambda: app.runner.latest.params.stride_length == 0.0925, what="runner")
     drawn = np.asarray(app.scene._trajectory.points)
-    assert np.ptp(drawn[..., 0]) > 0.09 + 0.3  # the segments sent to the page span the stride
+    assert np.ptp(drawn[..., 0]) > 0.0925 + 0.3  # the segments sent to the page span the stride
 
 
 def test_gait_dropdown_switches_the_gait(app, page):
+    app.pause_rendering()
     page.locator(f'[id="{uid(app.panel.handles["gait"])}"]').click()
     page.get_by_role("option", name="walk", exact=True).click()
     wait_for(lambda: app.params.gait == "walk", what="gait walk")
     wait_for(lambda: app.runner.latest.params.gait == "walk", what="runner gait walk")
 
 
-def test_download_then_upload_round_trips(app, page, tmp_path):
+def test_download_upload_round_trip_and_a_rejected_upload(app, page, tmp_path):
+    app.pause_rendering()
     open_tab(page, "Presets")
     with page.expect_download() as download:
         page.locator(f'button[id="{uid(app._download_btn)}"]').click()
@@ -115,31 +182,60 @@ def test_download_then_upload_round_trips(app, page, tmp_path):
     download.value.save_as(str(path))
     saved = app.params
     doc = json.loads(path.read_text())
-    assert doc["schema"] == "gaitlab-preset" and doc["params"]["stride_length"] == 0.09
+    assert doc["schema"] == "gaitlab-preset" and doc["params"]["stride_length"] == 0.0925
 
     app.change_params(app.lock.holder, stride_length=0.03, gait="trot")
     assert app.params != saved
-    page.locator(f'input[id="file_upload_{uid(app._upload_btn)}"]').set_input_files(str(path))
+    upload = page.locator(f'input[id="file_upload_{uid(app._upload_btn)}"]')
+    upload.set_input_files(str(path))
     wait_for(lambda: app.params == saved, what="the uploaded preset")
 
-
-def test_invalid_upload_shows_an_error_and_changes_nothing(app, page, tmp_path):
-    open_tab(page, "Presets")
-    before = app.params
     bad = tmp_path / "broken.json"
-    bad.write_text('{"schema": "gaitlab-preset", "version": 1, "params": {"stride_length": 7}}')
-    page.locator(f'input[id="file_upload_{uid(app._upload_btn)}"]').set_input_files(str(bad))
+    bad.write_text(
+        '{"schema": "gaitlab-preset", "version": 1, "params": {"stride_length": 7, "beta": 0}}'
+    )
+    upload.set_input_files(str(bad))
     page.get_by_text("Upload rejected").first.wait_for()
-    assert app.params == before
-    assert "stride_length" in page.content()
+    assert app.params == saved
+    text = page.content()
+    assert "2 problems" in text and "stride_length" in text and "beta" in text
+    # viser's own "File uploaded successfully" notice is closed: the rejection is the word.
+    wait_for(
+        lambda: page.get_by_text("File uploaded successfully").count() == 0,
+        what="viser's upload notice closed",
+    )
+
+
+def test_a_fall_shows_in_the_status_line_with_the_reset_button(app, page):
+    app.pause_rendering()
+    open_tab(page, "Presets")  # the user is looking elsewhere
+    # The page notes (wall clock, this machine) when the status line first says "fallen".
+    page.evaluate(WATCH_FOR_FALL)
+    app.runner.backend.tipped = True
+    wait_for(lambda: app.runner.latest.mode == RunMode.FALLEN, timeout=5.0, what="the fall")
+    fell = time.time()
+    page.get_by_text("fallen").first.wait_for()
+    shown = page.evaluate("window.__gaitlabFallenAt") / 1000.0 - fell
+    print(f"fall shown on the page {shown:.2f} s after the runner detected it")
+    # The server posts the line on its next frame (33 ms); the page shows it within 1 s when the
+    # machine is not starved. Measured 2.3 s with the load average at 11 on 2 cores (other
+    # software-rendered browsers running), hence the margin: a page that never updates fails.
+    assert shown < 10.0
+    button = page.locator(f'button[id="{uid(app._action_btn)}"]')
+    wait_for(lambda: button.inner_text() == "Reset", what="the Reset button")
+    app.runner.backend.tipped = False
+    button.click()
+    wait_for(lambda: app.runner.latest.mode != RunMode.FALLEN, what="reset after the fall")
+    wait_for(lambda: button.inner_text() == "Pause", what="the button back to Pause")
 
 
 def test_screenshot_for_the_readme_can_be_made(app, page, tmp_path):
     """The README's picture comes from the same page (see gaitlab.app.web.screenshot)."""
     from gaitlab.app.web.screenshot import capture
 
-    open_tab(page, "Gait")
+    open_tab(page, "Status")
     app.resume_rendering()
     out = Path(tmp_path) / "shot.png"
     capture(page, out)
     assert out.stat().st_size > 20_000
+    assert page.get_by_text("Software WebGL rendering detected").count() == 0

@@ -36,13 +36,16 @@ def app(tmp_path):
     app.close()
 
 
-def visit(app) -> None:
-    """One browser visit: connect, be counted as a client, receive the scene, leave."""
+def visit(app, frames: int = 2) -> None:
+    """One browser visit: connect, be counted as a client, receive the scene and ``frames``
+    rendered frames, leave."""
     with viser_client.connect(app.port, f"http://127.0.0.1:{app.port}") as ws:
         ws.send(viser_client.encode(viser_client.CAMERA))
         assert wait_for(lambda: app.server.get_clients())
-        frames = app.frames
-        assert wait_for(lambda: app.frames > frames + 2), "no frames rendered for a client"
+        start = app.frames
+        assert wait_for(lambda: app.frames > start + frames, timeout=20.0 + frames / 10), (
+            "no frames rendered for a client"
+        )
         for _ in range(5):  # read what the server sends meanwhile
             ws.recv(timeout=5)
     assert wait_for(lambda: not app.server.get_clients())
@@ -65,6 +68,9 @@ def test_connection_churn_grows_nothing_and_logs_no_error(app, caplog):
     caplog.set_level(logging.WARNING)
     for _ in range(3):  # the first visits start viser's workers and the scene's lazy nodes
         visit(app)
+    # One long visit: the (kinematic, odometry) robot walks past the grid's first step and the
+    # plots fill, so every node and widget property has had its first update.
+    visit(app, frames=150)
     first = sizes(app)
     visits = 8
     for _ in range(visits):

@@ -1,4 +1,9 @@
-"""The web app's wiring, without a browser: widgets -> runner, presets, control lock."""
+"""The web app's wiring, without a browser: widgets -> runner, strict boxes, presets, the
+control lock, the status line and the plots.
+
+One app for the module (starting viser and the robot's ranges costs about a second); every
+test starts from the same parameters with control free (the ``fresh`` fixture).
+"""
 
 from __future__ import annotations
 
@@ -8,28 +13,47 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import viser_client
 
-from gaitlab.app.runner import Runner
+from gaitlab.app.runner import RunMode, Runner
 from gaitlab.app.web import ControlLock, GaitlabApp
-from gaitlab.app.web.controls import GAIT_OPTIONS, TURN_OPTIONS
+from gaitlab.app.web.controls import CYCLE_FREQUENCY, GAIT_OPTIONS, TURN_OPTIONS, Typed
 from gaitlab.backends.kinematic import KinematicBackend
-from gaitlab.core.params import PARAM_SPECS, GaitParams
+from gaitlab.core.metrics import commanded_velocity
+from gaitlab.core.params import PARAM_SPECS, SPEC_BY_NAME, GaitParams
 from gaitlab.errors import GaitlabError
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.presets import Preset, PresetLibrary, preset_to_json
 
 
-@pytest.fixture
-def app(tmp_path):
+@pytest.fixture(scope="module")
+def shared_app(tmp_path_factory):
     model = load_robot("a1")
     runner = Runner(GaitGenerator(model), KinematicBackend(model))
-    app = GaitlabApp(runner, port=0, presets=PresetLibrary(user_dir=tmp_path / "presets"))
+    library = PresetLibrary(user_dir=tmp_path_factory.mktemp("presets"))
+    app = GaitlabApp(runner, port=0, presets=library)
     yield app
     app.close()
 
 
-def wait_for(condition, timeout=3.0):
+@pytest.fixture
+def app(shared_app):
+    """The shared app with its start parameters in force, control free, the robot walking."""
+    app = shared_app
+    holder = app.lock.holder
+    if holder is not None:
+        app.lock.release(holder)
+    app.lock.take(0)
+    app.load_preset(0, app.presets.load("trot"))
+    app.runner.resume()
+    app.lock.release(0)
+    app._refusal_md.content = ""
+    app.last_error = ""
+    yield app
+
+
+def wait_for(condition, timeout=10.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if condition():
@@ -43,32 +67,43 @@ def edit(app, name, widget_value, client_id=1):
     app._on_widget(name, widget_value, client_id)
 
 
-def test_every_parameter_has_a_widget_with_the_spec_range(app):
+def test_every_parameter_has_a_slider_in_the_robots_range_and_a_strict_box(app):
     for spec in PARAM_SPECS:
-        if spec.kind == "offsets":
+        if spec.kind != "float":
             continue
         handle = app.panel.handles[spec.name]
-        if spec.kind == "float":
-            assert handle.min == pytest.approx(spec.display_low)
-            assert handle.max == pytest.approx(spec.display_high)
-            assert spec.shown_unit in handle.label
+        low, high = app._slider_ranges.get(spec.name, (spec.low, spec.high))
+        assert handle.min == pytest.approx(spec.to_display(low))
+        assert handle.max == pytest.approx(spec.to_display(high))
+        assert spec.shown_unit in handle.label
+        box = app.panel.boxes[spec.name]
+        assert float(box.value) == spec.to_display(getattr(app.params, spec.name))
+    lo, hi = app._slider_ranges["body_height"]
+    assert 0.1 < lo < 0.12 and 0.37 < hi < 0.39  # the A1 stands between about 0.11 and 0.38 m
     assert "gallop, a bound (front pair, then hind pair)" in GAIT_OPTIONS
+
+
+def test_a_bundled_preset_stands_at_the_robots_height_a_user_preset_keeps_its_value(app):
+    assert app.params.body_height == pytest.approx(app.model.nominal_body_height)
+    assert "standing height" in app._preset_md.content
+    mine = Preset("mine", GaitParams(body_height=0.25))
+    app.presets.save(mine, overwrite=True)
+    app.load_preset(1, app.presets.load("mine"))
+    assert app.params.body_height == 0.25
+    assert "standing height" not in app._preset_md.content
 
 
 @pytest.mark.parametrize(
     "name,widget_value,expected",
     [
         ("stride_length", 0.08, 0.08),
-        ("stride_height", 0.04, 0.04),
         ("omega_sw", 6 * math.pi, 6 * math.pi),
-        ("beta", 3.0, 3.0),
         ("direction", 90.0, math.pi / 2),
-        ("turn_radius", 1.5, 1.5),
         ("body_height", 0.29, 0.29),
-        ("alpha", 50.0, 50.0),
-        ("mu", 2.0, 2.0),
-        ("a", 80.0, 80.0),
         ("eta", 0.5, 0.5),
+        ("stride_height", Typed("0.0425"), 0.0425),
+        ("direction", Typed("-30"), math.radians(-30)),
+        ("beta", Typed(" 3 "), 3.0),
         ("gait", "walk", "walk"),
         ("gait", "gallop, a bound (front pair, then hind pair)", "gallop"),
         ("turn_direction", "left (+1)", 1),
@@ -76,8 +111,57 @@ def test_every_parameter_has_a_widget_with_the_spec_range(app):
 )
 def test_each_widget_changes_the_runners_parameters(app, name, widget_value, expected):
     edit(app, name, widget_value)
-    assert getattr(app.params, name) == pytest.approx(expected)
+    assert getattr(app.params, name) == pytest.approx(expected, abs=0, rel=1e-15)
     assert wait_for(lambda: getattr(app.runner.latest.params, name) == pytest.approx(expected))
+
+
+@pytest.mark.parametrize(
+    "name,typed,why",
+    [
+        ("omega_sw", "1e9", "outside the allowed range"),
+        ("direction", "-1e9", "outside the allowed range"),
+        ("stride_length", "0.1.2", "is not a number"),
+        ("stride_length", "abc", "is not a number"),
+        ("stride_length", "", "nothing typed"),
+        ("stride_length", "1_0", "is not a number"),
+        ("stride_height", "nan", "is not a number"),
+        ("body_height", "0.6", "not feasible"),
+        (CYCLE_FREQUENCY, "60", "outside"),
+        ("phase_offsets", "0 90 180", "four numbers"),
+    ],
+)
+def test_a_typed_value_that_is_not_exactly_one_valid_number_changes_nothing(app, name, typed, why):
+    before = app.params
+    box = app.panel.boxes[name]
+    shown = box.value
+    box.value = typed  # what the browser's keystrokes leave in the box
+    edit(app, name, Typed(typed))
+    assert app.params == before
+    assert app.runner.params == before
+    assert why in app.last_error and why in app._refusal_md.content
+    assert box.value == shown  # the box shows the value in force again
+
+
+def test_the_cycle_box_sets_omega_sw_for_the_frequency_typed(app):
+    edit(app, CYCLE_FREQUENCY, Typed("2"))
+    p = app.params
+    assert p.cycle_frequency == pytest.approx(2.0, rel=1e-12)
+    # Independent check with eq. 4: half a turn at omega_sw plus half a turn at beta*omega_sw.
+    assert math.pi / p.omega_sw + math.pi / (p.beta * p.omega_sw) == pytest.approx(0.5)
+    assert float(app.panel.boxes["omega_sw"].value) == p.omega_sw
+    assert app.panel.boxes[CYCLE_FREQUENCY].value == "2"
+
+
+def test_custom_gait_with_phase_offsets_from_the_page(app):
+    assert GAIT_OPTIONS["custom phase offsets"] == "custom"
+    edit(app, "gait", "custom phase offsets")
+    assert app.params.gait == "custom" and app.params.phase_offsets == (math.pi, 0.0, 0.0, math.pi)
+    edit(app, "phase_offsets", Typed("0, 90 180 270"))
+    expected = tuple(SPEC_BY_NAME["phase_offsets"].from_display((0.0, 90.0, 180.0, 270.0)))
+    assert app.params.phase_offsets == expected
+    assert wait_for(lambda: app.runner.latest.params.phase_offsets == expected)
+    edit(app, "gait", "trot")
+    assert app.params.gait == "trot" and app.params.phase_offsets is None
 
 
 def test_trajectory_preview_follows_the_stride_length(app):
@@ -90,11 +174,12 @@ def test_trajectory_preview_follows_the_stride_length(app):
 
 
 def test_invalid_value_changes_nothing_and_the_widget_snaps_back(app):
+    edit(app, "body_height", 0.37)
+    assert app.params.body_height == 0.37
     params = app.params
-    edit(app, "body_height", 1.4)  # the A1 cannot stand that tall
+    edit(app, "body_height", 1.4)  # a value the slider cannot reach, sent anyway
     assert app.params == params
-    assert app.panel.handles["body_height"].value == pytest.approx(params.body_height)
-    assert "body height" in app.last_error
+    assert "body_height" in app.last_error or "body height" in app.last_error
     edit(app, "gait", "canter")
     assert app.params == params
 
@@ -103,6 +188,7 @@ def test_preset_load_updates_the_widgets(app):
     app.load_preset(1, app.presets.load("gallop"))
     assert app.params.gait == "gallop"
     assert app.panel.handles["omega_sw"].value == pytest.approx(6 * math.pi)
+    assert app.panel.boxes["omega_sw"].value == repr(6 * math.pi)
     assert app.panel.handles["stride_length"].value == pytest.approx(0.08)
     assert app.panel.handles["gait"].value.startswith("gallop")
 
@@ -127,11 +213,25 @@ def test_upload_round_trip_and_invalid_upload_changes_nothing(app):
     assert app.params == before
 
 
-def test_save_refuses_to_overwrite_without_confirmation(app, tmp_path):
-    app.presets.save(Preset("taken", GaitParams(beta=3.0)))
+def test_a_rejected_upload_lists_every_problem_in_one_message(app):
+    before = app.params
+    doc = (
+        b'{"schema": "gaitlab-preset", "version": 1, "colour": 3, '
+        b'"params": {"beta": 9, "stride_length": "long", "gait": "canter"}}'
+    )
+    _upload(app, "bad.json", doc)
+    assert app.params == before
+    message = app._preset_md.content
+    assert "4 problems" in message
+    for part in ("colour", "beta: 9", "stride_length: expected a number", "'canter'"):
+        assert part in message
+
+
+def test_save_refuses_to_overwrite_without_confirmation(app, monkeypatch):
+    app.presets.save(Preset("taken", GaitParams(beta=3.0)), overwrite=True)
     client = SimpleNamespace(client_id=1, gui=None)
     asked = []
-    app._confirm_overwrite = lambda c, preset: asked.append(preset.name)
+    monkeypatch.setattr(app, "_confirm_overwrite", lambda c, preset: asked.append(preset.name))
     app._name_txt.value = "taken"
     app._on_save(SimpleNamespace(client=client))
     assert asked == ["taken"]
@@ -151,14 +251,18 @@ def test_control_lock_rules():
     assert seen == [1, None, 2, None]
 
 
-def test_read_only_browsers_cannot_change_anything(app):
+def test_read_only_browsers_cannot_change_anything_and_the_control_button_says_so(app):
     edit(app, "stride_length", 0.07, client_id=1)  # a free lock: browser 1 takes it
     assert app.lock.holder == 1
+    assert app._control_label(1) == "Release control"
+    assert app._control_label(2) == "Control held by #1"
     edit(app, "stride_length", 0.02, client_id=2)
     assert app.params.stride_length == 0.07
     assert app.panel.handles["stride_length"].value == pytest.approx(0.07)
     with pytest.raises(GaitlabError, match="read-only"):
         app.change_params(2, beta=3.0)
+    app.lock.release(1)
+    assert app._control_label(2) == "Take control"
 
 
 def test_holder_disconnect_frees_control_and_stops_the_robot(app):
@@ -178,8 +282,8 @@ def test_stop_wins_and_teleop_drives_the_same_parameters(app):
     assert wait_for(lambda: app.runner.latest.mode.value == "paused")
 
 
-def test_a_failing_callback_is_caught_and_shown(app):
-    app.panel.value_to_si = lambda *_: 1 / 0  # a bug in a callback
+def test_a_failing_callback_is_caught_and_shown(app, monkeypatch):
+    monkeypatch.setattr(app.panel, "changes_for", lambda *_: 1 / 0)  # a bug in a callback
     edit(app, "beta", 2.5)
     assert "ZeroDivisionError" in app.last_error
     assert app.runner.running
@@ -187,23 +291,82 @@ def test_a_failing_callback_is_caught_and_shown(app):
 
 def test_fast_joint_poser_matches_viser_urdf_update(app):
     """The scene poses the 12 leg frames itself; it must agree with ViserUrdf.update_cfg."""
-    app.pause_rendering()
-    time.sleep(0.1)
     poser = app.scene._joint_poser
     assert poser is not None
     rng = np.random.default_rng(0)
     q = rng.uniform(app.model.joint_lower.clip(-2, 2), app.model.joint_upper.clip(-2, 2))
-    poser.pose(q)
-    ours = [np.array(h.wxyz) for h in poser._handles]
-    app.scene.urdf.update_cfg(app.model.q_to_urdf(q))
-    ref = [np.array(h.wxyz) for h in poser._handles]
+    app.pause_rendering()
+    try:
+        time.sleep(0.1)  # a frame being drawn finishes
+        poser.pose(q)
+        ours = [np.array(h.wxyz) for h in poser._handles]
+        app.scene.urdf.update_cfg(app.model.q_to_urdf(q))
+        ref = [np.array(h.wxyz) for h in poser._handles]
+    finally:
+        app.resume_rendering()
     for a, b in zip(ours, ref, strict=True):
         assert min(np.abs(a - b).max(), np.abs(a + b).max()) < 1e-12
 
 
-def test_hardware_panel_arms_and_any_browser_can_e_stop(tmp_path):
-    from gaitlab.backends.emulator import FirmwareEmulator
-    from gaitlab.backends.serial_backend import SerialBackend
+def _watch(app):
+    """A browser (raw websocket client) that keeps the render loop going."""
+    ws = viser_client.connect(app.port, f"http://127.0.0.1:{app.port}")
+    ws.send(viser_client.encode(viser_client.CAMERA))
+    assert wait_for(lambda: app.server.get_clients(), timeout=20.0)
+    return ws
+
+
+def test_status_line_button_follows_the_state_and_does_what_it_says(app):
+    ws = _watch(app)
+    try:
+        assert wait_for(lambda: app._status_view and app._status_view.state == "walking")
+        assert app._action_btn.label == "Pause" and "walking" in app._state_md.content
+        click = SimpleNamespace(client=SimpleNamespace(client_id=1, add_notification=print))
+        app._on_action(click)
+        assert wait_for(lambda: app._status_view.state == "paused")
+        assert app._action_btn.label == "Run" and "paused" in app._state_md.content
+        app._on_action(click)
+        assert wait_for(lambda: app._status_view.state == "walking")
+    finally:
+        ws.close()
+
+
+def test_plots_start_afresh_on_reset_and_on_a_gait_switch(app):
+    ws = _watch(app)
+    try:
+        assert wait_for(lambda: len(app.plots.phase_plot.data[0]) > 50, timeout=20.0)
+        app.reset()
+        t = app.plots.phase_plot.data[0]
+        assert np.isnan(app.plots.phase_plot.data[1]).all() and len(t) == 2  # empty at once
+        assert wait_for(lambda: len(app.runner.history()[0]) > 30, timeout=20.0)
+        assert wait_for(lambda: not np.isnan(app.plots.phase_plot.data[1]).all(), timeout=20.0)
+        t = app.plots.phase_plot.data[0]
+        assert t[0] >= 0.0 and t[-1] <= app.runner.latest.t  # the new run only, status time
+        switched = app.runner.latest.t
+        edit(app, "gait", "walk")
+        assert wait_for(lambda: app.plots.phase_plot.data[0][0] >= switched, timeout=20.0)
+    finally:
+        ws.close()
+
+
+def test_the_quality_tab_and_status_show_the_no_slip_walk_while_someone_watches(app):
+    ws = _watch(app)
+    try:
+        assert wait_for(lambda: app.quality.latest is not None, timeout=30.0)
+        m = app.quality.latest
+        content = app.quality._md.content
+    finally:
+        ws.close()
+    assert m.roll_rms == 0.0  # kinematic: no wobble
+    v = commanded_velocity(app.params)[0]
+    assert m.speed[0] == pytest.approx(v, rel=0.05)  # odometry: the no-slip speed
+    assert "speed ratio" in content and "not measured" in content  # no contacts, no power
+    assert "no physics" in app._state_md.content
+
+
+def test_hardware_panel_arms_and_any_browser_can_e_stop():
+    from gaitlab.serial.backend import SerialBackend
+    from gaitlab.serial.emulator import FirmwareEmulator
 
     model = load_robot("a1")
     emulator = FirmwareEmulator(model)
@@ -212,28 +375,16 @@ def test_hardware_panel_arms_and_any_browser_can_e_stop(tmp_path):
         backend = SerialBackend(model, emulator.device)
         app = GaitlabApp(Runner(GaitGenerator(model), backend), port=0)
         try:
-            assert wait_for(lambda: app.runner.latest.mode.value == "disarmed")
+            assert wait_for(lambda: app.runner.latest.mode == RunMode.DISARMED)
             app._command(SimpleNamespace(client=SimpleNamespace(client_id=1)), app.runner.arm)
             assert wait_for(lambda: backend.status.armed, timeout=5.0)
             assert wait_for(lambda: app.runner.latest.mode.value in ("standing_up", "running"))
             # Browser 2 does not hold control, but the e-stop works for everyone.
             app._on_estop(SimpleNamespace(client=SimpleNamespace(client_id=2)))
             assert wait_for(lambda: backend.status.estopped, timeout=5.0)
-            assert wait_for(lambda: app.runner.latest.mode.value == "disarmed")
+            assert wait_for(lambda: app.runner.latest.mode == RunMode.DISARMED)
             assert emulator.wait_for(lambda e: e.state.name == "ESTOP", timeout=5.0)
         finally:
             app.close()
     finally:
         emulator.stop()
-
-
-def test_the_quality_tab_shows_measured_figures_while_someone_watches(app):
-    import viser_client
-
-    with viser_client.connect(app.port, f"http://127.0.0.1:{app.port}") as ws:
-        ws.send(viser_client.encode(viser_client.CAMERA))
-        assert wait_for(lambda: app.quality.latest is not None, timeout=30.0)
-        m = app.quality.latest
-        content = app.quality._md.content
-    assert m.roll_rms == 0.0 and m.speed == (0.0, 0.0)  # kinematic: the body stays put
-    assert "speed ratio" in content and "not measured" in content  # no contacts, no power

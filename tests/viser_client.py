@@ -36,3 +36,16 @@ def connect(port: int, origin: str | None, *, headers=None):
         open_timeout=10,
         max_size=None,  # the scene (meshes) comes in one large message
     )
+
+
+def decode(data: bytes) -> list[dict]:
+    """The messages in one server -> browser websocket frame (viser 1.1's wire format: sizes,
+    a zstd-compressed msgpack document with the messages, then raw array buffers)."""
+    import zstandard
+
+    inner_size = int.from_bytes(data[0:8], "little")
+    compressed_size = int.from_bytes(data[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(
+        data[16 : 16 + compressed_size], max_output_size=inner_size
+    )
+    return list(msgspec.msgpack.decode(inner)["messages"])

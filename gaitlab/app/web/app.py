@@ -14,7 +14,6 @@ to a stop in place. Stop works for everyone, always.
 from __future__ import annotations
 
 import contextlib
-import functools
 import ipaddress
 import logging
 import math
@@ -22,7 +21,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, assert_never
 
 import numpy as np
 import viser
@@ -30,25 +29,29 @@ import viser
 from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.app.web import viser_guard
 from gaitlab.app.web.access import AccessPolicy
+from gaitlab.app.web.callbacks import guarded
 from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.lock import ControlLock
+from gaitlab.app.web.plots import LegPlots
+from gaitlab.app.web.preset_tab import PresetTab
 from gaitlab.app.web.quality_panel import QualityPanel
+from gaitlab.app.web.ranges import robot_ranges
 from gaitlab.app.web.scene import RobotScene
+from gaitlab.app.web.status import ACTION_COLORS, Action, StatusView, describe_status
+from gaitlab.app.web.tune_panel import TunePanel
 from gaitlab.core.analysis import measure_gait
 from gaitlab.core.gaits import GAIT_LABELS
 from gaitlab.core.legs import LEG_NAMES
 from gaitlab.core.params import GaitParams
-from gaitlab.errors import GaitlabError, PresetError
+from gaitlab.errors import GaitlabError
 from gaitlab.robot.generator import preview_cycle
 from gaitlab.robot.presets import (
     MAX_PRESET_BYTES,
-    Preset,
-    PresetExistsError,
     PresetLibrary,
-    check_preset_name,
-    preset_from_json,
-    preset_to_json,
 )
+
+if TYPE_CHECKING:
+    from gaitlab.tune.executors import EpisodeExecutor
 
 __all__ = ["GaitlabApp", "TELEOP_MOVES"]
 
@@ -72,44 +75,11 @@ CAMERA_POSITION = (0.6, -0.8, 0.5)
 CAMERA_LOOK_AT = (0.0, 0.0, 0.15)
 NEW_CLIENT_VIEW_FRAMES = 20
 """Rendered frames during which a new browser's camera is put on the default view."""
-_LEG_STROKES = ("#e6503c", "#3c8ce6", "#f0aa28", "#5abe5a")
+CAMERA_REFRESH_FRAMES = 15
+"""A following camera is sent again every this many frames, even if it seems in place."""
 
 
-def _leg_plot(gui: viser.GuiApi, title: str, y_range: tuple[float, float], *, fill: bool) -> Any:
-    """A uPlot of one series per leg against time."""
-    series = [
-        {
-            "label": n,
-            "stroke": c,
-            "width": 2 if fill else 1.5,
-            **({"fill": c + "66"} if fill else {}),
-        }
-        for n, c in zip(LEG_NAMES, _LEG_STROKES, strict=True)
-    ]
-    return gui.add_uplot(
-        data=(np.zeros(2), *(np.zeros(2) for _ in LEG_NAMES)),
-        series=({"label": "t [s]"}, *series),
-        scales={"x": {"time": False, "auto": True}, "y": {"auto": False, "range": list(y_range)}},
-        title=title,
-        aspect=2.0,
-    )
-
-
-def _guarded(fn: Callable[..., None]) -> Callable[..., None]:
-    """Wrap a UI callback: an exception is logged and shown, never propagated."""
-
-    @functools.wraps(fn)
-    def wrapper(self: GaitlabApp, *args: Any, **kwargs: Any) -> None:
-        try:
-            fn(self, *args, **kwargs)
-        except Exception as exc:  # a callback must never take anything down
-            log.exception("UI callback %s failed", fn.__name__)
-            self._show_error(f"{type(exc).__name__}: {exc}")
-
-    return wrapper
-
-
-class GaitlabApp:
+class GaitlabApp(PresetTab):
     """The web UI around ``runner`` (which the app starts in real time and stops on close).
 
     Args:
@@ -136,8 +106,10 @@ class GaitlabApp:
         preset_name: str = "trot",
         allow_origins: Sequence[str] = (),
         token: str | None = None,
+        tune_executor: Callable[[int], EpisodeExecutor] | None = None,
     ) -> None:
         self.runner = runner
+        self._tune_executor = tune_executor
         self.model = runner.generator.model
         self.presets = presets if presets is not None else PresetLibrary()
         self.lock = ControlLock()
@@ -150,6 +122,22 @@ class GaitlabApp:
         self.frames = 0
         self.last_error: str = ""
         self._followed: dict[int, int] = {}
+        self._control_buttons: dict[int, Any] = {}
+        self._last_mode: Any = None
+        self._last_gait = self._params.gait
+        self._measured_period: float | None = None
+        self.ranges = robot_ranges(self.model)
+        self._slider_ranges = {
+            name: r
+            for name in ("body_height", "stride_length", "stride_height")
+            if (r := self.ranges.slider_range(name)) is not None
+        }
+        self._adopt_standing_height(preset_name)
+        self._odometry_note = (
+            ""
+            if runner.backend.has_physics
+            else "no physics: the body moves as the feet would carry it without slipping"
+        )
 
         self.server = viser_guard.start_server(
             host,
@@ -183,6 +171,11 @@ class GaitlabApp:
         gui = self.server.gui
         backend = self.runner.backend
         gui.add_markdown(f"**gaitlab** · {self.model.name} · backend `{backend.name}`")
+        # The status line and its one button, above everything: always in view.
+        self._state_md = gui.add_markdown("● **starting**")
+        self._action_btn = gui.add_button(Action.PAUSE.value, color=ACTION_COLORS[Action.PAUSE])
+        self._action_btn.on_click(self._on_action)
+        self._status_view: StatusView | None = None
         self._control_md = gui.add_markdown("Control: free — change any value to take it.")
         if backend.needs_arming:
             # Hardware: the e-stop sits above everything and works for every browser.
@@ -196,15 +189,14 @@ class GaitlabApp:
             self._hw_md = gui.add_markdown("hardware: connecting…")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Gait"):
-            self.panel = ParamPanel(gui, self._params, self._on_widget)
             self._cycle_md = gui.add_markdown("")
+            self._param_md = gui.add_markdown(self._ranges_text())
+            self._refusal_md = gui.add_markdown("")
+            self.panel = ParamPanel(gui, self._params, self._on_widget, ranges=self._slider_ranges)
         with tabs.add_tab("Drive"):
             with gui.add_folder("Run"):
-                self._run_btn = gui.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
-                self._pause_btn = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+                # Run / Pause is the status line's button (one button, its label the action).
                 self._reset_btn = gui.add_button("Reset", icon=viser.Icon.REFRESH)
-                self._run_btn.on_click(lambda e: self._command(e, self.runner.resume))
-                self._pause_btn.on_click(lambda e: self._command(e, self.runner.pause))
                 self._reset_btn.on_click(lambda e: self._reset(e))
                 self._follow = gui.add_checkbox("Camera follows the robot", initial_value=True)
                 if backend.teleports:
@@ -232,27 +224,7 @@ class GaitlabApp:
             with tabs.add_tab("Hardware"):
                 self._build_hardware_tab(gui)
         with tabs.add_tab("Presets"):
-            self._preset_dd = gui.add_dropdown(
-                "Preset",
-                tuple(self.presets.names()),
-                initial_value=preset_name
-                if preset_name in self.presets.names()
-                else self.presets.names()[0],
-            )
-            self._load_btn = gui.add_button("Load preset")
-            self._load_btn.on_click(self._on_load)
-            self._name_txt = gui.add_text("Save as", initial_value="my_gait")
-            self._save_btn = gui.add_button("Save preset")
-            self._save_btn.on_click(self._on_save)
-            self._download_btn = gui.add_button(
-                "Download current as file", icon=viser.Icon.DOWNLOAD
-            )
-            self._download_btn.on_click(self._on_download)
-            self._upload_btn = gui.add_upload_button(
-                "Upload preset file", icon=viser.Icon.UPLOAD, mime_type="application/json"
-            )
-            self._upload_btn.on_upload(self._on_upload)
-            self._preset_md = gui.add_markdown("")
+            self._build_presets_tab(gui, preset_name)
         with tabs.add_tab("Quality"):
             self.quality = QualityPanel(
                 gui,
@@ -260,12 +232,13 @@ class GaitlabApp:
                 has_contacts=backend.has_physics,
                 mass=self.model.mass,
             )
+        with tabs.add_tab("Tune"):
+            self.tune = TunePanel(
+                gui, self, robot=str(self.model.urdf_path), make_executor=self._tune_executor
+            )
         with tabs.add_tab("Status"):
             self._status_md = gui.add_markdown("starting…")
-            self._phase_plot = _leg_plot(gui, "Oscillator phases [rad]", (-3.3, 3.3), fill=False)
-            self._gait_plot = _leg_plot(
-                gui, "Gait diagram: stance (filled) per leg, RF bottom", (-0.2, 4.0), fill=True
-            )
+            self.plots = LegPlots(gui)
         self._update_cycle_text()
 
     def _build_hardware_tab(self, gui: viser.GuiApi) -> None:
@@ -313,11 +286,11 @@ class GaitlabApp:
             )
         self._jog_offsets = np.zeros((4, 3))
 
-    @_guarded
+    @guarded
     def _on_estop(self, event: viser.GuiEvent) -> None:
         self.runner.estop()  # anyone, always
 
-    @_guarded
+    @guarded
     def _on_jog(self, event: viser.GuiEvent, sign: float) -> None:
         if not self._may_control(event.client):
             return
@@ -335,13 +308,29 @@ class GaitlabApp:
     def _on_connect(self, client: viser.ClientHandle) -> None:
         with client.gui.add_folder("This browser", order=-100):
             client.gui.add_markdown(f"You are browser **#{client.client_id}**.")
-            take = client.gui.add_button("Take control")
-            release = client.gui.add_button("Release control")
-            take.on_click(lambda e: self._take(e.client))
-            release.on_click(lambda e: self.lock.release(e.client.client_id))
+            # One button; its label is what it will do for this browser now.
+            button = client.gui.add_button(self._control_label(client.client_id))
+            button.on_click(lambda e: self._toggle_control(e.client))
+        self._control_buttons[client.client_id] = button
+
+    def _control_label(self, client_id: int) -> str:
+        holder = self.lock.holder
+        if holder == client_id:
+            return "Release control"
+        return "Take control" if holder is None else f"Control held by #{holder}"
+
+    @guarded
+    def _toggle_control(self, client: viser.ClientHandle | None) -> None:
+        if client is None:
+            return
+        if self.lock.holder == client.client_id:
+            self.lock.release(client.client_id)
+        else:
+            self._take(client)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         self._followed.pop(client.client_id, None)
+        self._control_buttons.pop(client.client_id, None)
         if self.lock.drop(client.client_id):
             log.info("controlling browser #%s left: stopping the robot in place", client.client_id)
             self.runner.pause()
@@ -363,6 +352,8 @@ class GaitlabApp:
             if holder is None
             else f"Control: held by browser **#{holder}** (others watch read-only)."
         )
+        for client_id, button in list(self._control_buttons.items()):
+            button.label = self._control_label(client_id)
 
     def _may_control(self, client: viser.ClientHandle | None) -> bool:
         """True if ``client`` holds control, taking it when it is free."""
@@ -394,6 +385,10 @@ class GaitlabApp:
         self._require_control(client_id)
         return self._set_params(lambda p: p.replace(**changes))
 
+    def take_control(self, client_id: int | None) -> bool:
+        """Whether ``client_id`` holds control now (taken if it was free)."""
+        return client_id is not None and self.lock.take(client_id)
+
     def _require_control(self, client_id: int | None) -> None:
         """Take control for ``client_id`` if free; raise if another browser holds it."""
         if client_id is None or not self.lock.take(client_id):
@@ -403,19 +398,24 @@ class GaitlabApp:
         with self._edit_lock:
             new = make(self._params)
             self.runner.set_params(new)  # validates (body height vs the robot): may raise
-            self._params = new
+            old, self._params = self._params, new
+        if new.gait != old.gait or new.phase_offsets != old.phase_offsets:
+            latest = self.runner.latest
+            self.plots.clear(latest.t if latest is not None else 0.0)  # one gait per plot
         self.panel.show(new)
         self.scene.set_preview(preview_cycle(self.model, new))
         self._update_cycle_text()
         return new
 
-    @_guarded
+    @guarded
     def _on_widget(self, name: str, value: Any, client_id: int | None) -> None:
         try:
-            self.change_params(client_id, **{name: self.panel.value_to_si(name, value)})
+            self.change_params(client_id, **self.panel.changes_for(name, value, self._params))
         except (GaitlabError, ValueError) as exc:
             self.panel.show(self._params)  # the widget goes back to the value in force
-            self._show_error(str(exc), client_id)
+            self._show_error(f"Refused, nothing changed: {exc}", client_id, where=self._refusal_md)
+            return
+        self._refusal_md.content = ""
 
     def _update_cycle_text(self) -> None:
         p = self._params
@@ -425,22 +425,66 @@ class GaitlabApp:
         if preview is not None and not preview.ok.all():
             legs = [LEG_NAMES[k] for k in range(4) if not preview.ok[:, k].all()]
             warn = f"\n\n⚠ **Unreachable** for {', '.join(legs)}: magenta parts of the trajectory are held at the last reachable target."
-        self._cycle_md.content = f"Cycle {p.cycle_frequency:.2f} Hz ({p.cycle_period * 1000:.0f} ms), duty factor {p.duty_factor:.2f} · {label}{warn}"
+        measured = ""
+        if self._measured_period is not None:
+            measured = f" · measured {1.0 / self._measured_period:.2f} Hz"
+        self._cycle_md.content = (
+            f"**Gait cycle {p.cycle_frequency:.2f} Hz** (period {p.cycle_period * 1000:.0f} ms: "
+            f"stance π/ω_sw + swing π/(β ω_sw)){measured} · duty factor {p.duty_factor:.2f} · "
+            f"{label}{warn}"
+        )
+
+    def _ranges_text(self) -> str:
+        r = self.ranges
+        lo, hi = r.body_height
+        return (
+            f"Sliders fit the {self.model.name}: body height {lo:.3f}-{hi:.3f} m (stands at "
+            f"{r.standing_height:.3f} m), stride length up to {r.stride_length[1]:.3f} m, "
+            f"height up to {r.stride_height[1]:.3f} m. Type a value into a box and press Enter."
+        )
 
     # -- buttons -----------------------------------------------------------------------------
 
-    @_guarded
+    @guarded
     def _command(self, event: viser.GuiEvent, action: Callable[[], None]) -> None:
         if self._may_control(event.client):
             action()
 
-    @_guarded
+    @guarded
     def _reset(self, event: viser.GuiEvent) -> None:
         if self._may_control(event.client):
-            self.runner.reset()
-            self.scene.reset_paths()
+            self.reset()
 
-    @_guarded
+    def reset(self) -> None:
+        """Back to the start pose; the paths, trails and plots start afresh."""
+        self.runner.reset()
+        self.scene.reset_paths()
+        self.plots.clear(-math.inf)
+        self._measured_period = None
+
+    @guarded
+    def _on_action(self, event: viser.GuiEvent) -> None:
+        """The status line's button: the one action that helps in the current state."""
+        view = self._status_view
+        if view is None or not self._may_control(event.client):
+            return
+        action = view.action
+        if action is Action.PAUSE:
+            self.runner.pause()
+        elif action is Action.RUN:
+            self.runner.resume()
+        elif action is Action.RESET:
+            self.reset()
+        elif action is Action.ARM:
+            self.runner.arm()
+        elif action is Action.RECONNECT:
+            self.runner.reconnect(None)
+        elif action is Action.CLEAR_ESTOP:
+            self.runner.clear_estop()
+        else:
+            assert_never(action)
+
+    @guarded
     def _on_speed(self, event: viser.GuiEvent) -> None:
         if event.client is None:
             return
@@ -449,7 +493,7 @@ class GaitlabApp:
         else:
             self._speed.value = self.runner.speed
 
-    @_guarded
+    @guarded
     def _on_stop(self, event: viser.GuiEvent) -> None:
         self.stop_robot()
 
@@ -457,13 +501,13 @@ class GaitlabApp:
         """Stop in place (stride shrinks to a standing pose). Anyone may; it always wins."""
         self.runner.pause()
 
-    @_guarded
+    @guarded
     def _on_move(self, event: viser.GuiEvent) -> None:
         if not self._may_control(event.client):
             return
         self.teleop(event.client.client_id, direction_deg=TELEOP_MOVES[event.target.value], turn=0)
 
-    @_guarded
+    @guarded
     def _on_turn(self, event: viser.GuiEvent) -> None:
         if not self._may_control(event.client):
             return
@@ -481,88 +525,6 @@ class GaitlabApp:
             stride_length=float(self._teleop_stride.value),
         )
         self.runner.resume()
-
-    # -- presets -----------------------------------------------------------------------------
-
-    def load_preset(self, client_id: int | None, preset: Preset) -> None:
-        """Switch to ``preset`` (the gait moves to it smoothly: the oscillators are not reset)."""
-        self._require_control(client_id)
-        self._set_params(lambda _p: preset.params)
-        self._preset_md.content = f"Loaded **{preset.name}**. {preset.description}"
-
-    @_guarded
-    def _on_load(self, event: viser.GuiEvent) -> None:
-        try:
-            self.load_preset(event.client.client_id, self.presets.load(self._preset_dd.value))
-        except GaitlabError as exc:
-            self._show_error(str(exc), event.client.client_id, where=self._preset_md)
-
-    @_guarded
-    def _on_save(self, event: viser.GuiEvent) -> None:
-        client = event.client
-        name = str(self._name_txt.value).strip()
-        try:
-            check_preset_name(name)
-            preset = Preset(
-                name, self._params, f"saved from the gaitlab web app ({self.model.name})"
-            )
-            try:
-                self.presets.save(preset)
-            except PresetExistsError:
-                self._confirm_overwrite(client, preset)
-                return
-            self._preset_saved(name)
-        except GaitlabError as exc:
-            self._show_error(str(exc), client.client_id, where=self._preset_md)
-
-    def _confirm_overwrite(self, client: viser.ClientHandle, preset: Preset) -> None:
-        with client.gui.add_modal(f"Overwrite preset '{preset.name}'?") as modal:
-            client.gui.add_markdown(f"A preset named **{preset.name}** exists. Replace it?")
-            yes = client.gui.add_button("Overwrite", color="red")
-            no = client.gui.add_button("Cancel")
-
-            @yes.on_click
-            def _(_e: viser.GuiEvent) -> None:
-                modal.close()
-                try:
-                    self.presets.save(preset, overwrite=True)
-                    self._preset_saved(preset.name)
-                except GaitlabError as exc:
-                    self._show_error(str(exc), client.client_id, where=self._preset_md)
-
-            no.on_click(lambda _e: modal.close())
-
-    def _preset_saved(self, name: str) -> None:
-        self._preset_dd.options = tuple(self.presets.names())
-        self._preset_dd.value = name
-        self._preset_md.content = f"Saved **{name}** to `{self.presets.user_dir}`."
-
-    @_guarded
-    def _on_download(self, event: viser.GuiEvent) -> None:
-        name = str(self._name_txt.value).strip() or "gaitlab_preset"
-        try:
-            check_preset_name(name)
-        except PresetError:
-            name = "gaitlab_preset"
-        text = preset_to_json(
-            Preset(name, self._params, f"downloaded from gaitlab ({self.model.name})")
-        )
-        event.client.send_file_download(f"{name}.json", text.encode(), save_immediately=True)
-
-    @_guarded
-    def _on_upload(self, event: viser.GuiEvent) -> None:
-        upload = event.target.value
-        client_id = event.client.client_id if event.client else None
-        try:
-            stem = upload.name.rsplit(".", 1)[0]
-            preset = preset_from_json(
-                upload.content, source=upload.name, name=stem if stem else None
-            )
-            self.load_preset(client_id, preset)
-        except GaitlabError as exc:
-            self._show_error(
-                f"Upload rejected, nothing changed: {exc}", client_id, where=self._preset_md
-            )
 
     # -- errors ------------------------------------------------------------------------------
 
@@ -587,7 +549,8 @@ class GaitlabApp:
     # -- rendering ---------------------------------------------------------------------------
 
     def pause_rendering(self) -> None:
-        """Stop posting scene updates (tests quiesce the page with it)."""
+        """Stop posting scene, plot and panel updates (tests quiesce the page with it); the
+        status line above the tabs stays live."""
         self._render_paused.set()
 
     def resume_rendering(self) -> None:
@@ -604,7 +567,15 @@ class GaitlabApp:
             watched = bool(self.server.get_clients())
             if not watched:
                 self._followed.clear()  # a frame may have re-added a browser that just left
-            if not self._render_paused.is_set() and watched:
+            if self._render_paused.is_set() and watched:
+                # The scene is frozen (tests quiesce the page), the status line stays live.
+                snap = self.runner.latest
+                try:
+                    if snap is not None:
+                        self._update_state_line(snap)
+                except Exception:  # a bad frame must not end the loop
+                    log.exception("status line update failed")
+            elif watched:
                 c0 = time.thread_time()
                 try:
                     self._render_frame()
@@ -630,6 +601,7 @@ class GaitlabApp:
             self.scene.update(snap)
         self._follow_camera(snap)
         self.quality.add(snap)
+        self._update_state_line(snap)  # every frame: a fall shows within one frame period
         if self.frames % STATUS_EVERY == 0:
             self._update_status(snap)
             self._update_plots()
@@ -637,7 +609,13 @@ class GaitlabApp:
 
     def _follow_camera(self, snap: RunnerSnapshot) -> None:
         """Keep every browser's camera looking at the body (its view angle and distance stay
-        the user's: only the point looked at moves with the robot in the ground plane)."""
+        the user's: only the point looked at moves with the robot in the ground plane).
+
+        Idempotent and newest-wins: each update is the whole desired camera (position and
+        look-at), and it is sent again every :data:`CAMERA_REFRESH_FRAMES` frames even when
+        the server's copy of the camera already matches, so a browser that lagged, dropped or
+        overrode an update catches up by itself (viser keeps only the newest camera message
+        for a slow browser)."""
         if not self._follow.value:
             return
         target = np.array([*snap.state.base_position[:2], CAMERA_LOOK_AT[2]])
@@ -648,29 +626,49 @@ class GaitlabApp:
             self._followed.pop(gone, None)
         for client_id, client in clients.items():
             camera = client.camera
-            look_at = np.asarray(camera.look_at, dtype=float)
+            # One read of each: the event loop may replace them with the browser's report.
+            look_at = np.array(camera.look_at, dtype=float)
+            position = np.array(camera.position, dtype=float)
             seen = self._followed.get(client_id, 0)
+            self._followed[client_id] = seen + 1
             if seen < NEW_CLIENT_VIEW_FRAMES:
                 # A new browser starts from the default view, centred on the robot (repeated for
                 # a few frames: the page applies its own initial camera once it is up).
-                self._followed[client_id] = seen + 1
                 offset = np.subtract(CAMERA_POSITION, CAMERA_LOOK_AT)
-            elif np.linalg.norm(look_at - target) < 1e-3:
-                continue
             else:
-                offset = np.asarray(camera.position, dtype=float) - look_at
+                offset = position - look_at
+                at_target = np.linalg.norm(look_at - target) < 1e-3
+                if at_target and seen % CAMERA_REFRESH_FRAMES:
+                    continue
+            if not (np.all(np.isfinite(offset)) and np.linalg.norm(offset) > 1e-3):
+                offset = np.subtract(CAMERA_POSITION, CAMERA_LOOK_AT)
             with client.atomic():
                 # viser moves look_at along with position: set position first, then look_at.
                 camera.position = target + offset
                 camera.look_at = target
 
+    def _update_state_line(self, snap: RunnerSnapshot) -> None:
+        """The status line above the tabs and its button (sent only when they change)."""
+        backend = self.runner.backend
+        view = describe_status(
+            snap, backend.status, needs_arming=backend.needs_arming, odometry=self._odometry_note
+        )
+        previous, self._status_view = self._status_view, view
+        if previous is not None and previous.markdown == view.markdown:
+            return
+        self._state_md.content = view.markdown
+        if previous is None or previous.action != view.action:
+            self._action_btn.label = view.action.value
+            self._action_btn.color = ACTION_COLORS[view.action]
+
     def _update_status(self, snap: RunnerSnapshot) -> None:
-        rpy = snap.state.rpy
         lines = [
             f"**{snap.mode.value}** · control {snap.tick_rate:.0f} Hz · overruns {snap.overruns} · t {snap.t:.1f} s",
-            f"distance {snap.distance:.2f} m · heading {math.degrees(rpy[2]):+.1f}° · gait {GAIT_LABELS.get(snap.params.gait, snap.params.gait)}",
+            f"path walked {snap.path_length:.2f} m · straight-line distance {snap.distance:.2f} m · heading {math.degrees(snap.heading):+.1f}° · gait {GAIT_LABELS.get(snap.params.gait, snap.params.gait)}",
         ]
         t, phase, _stance = self.runner.history()
+        keep = t >= self.plots.since
+        t, phase = t[keep], phase[keep]
         m = measure_gait(t, phase) if len(t) > 10 else None
         if m is not None:
             offsets = " ".join(
@@ -679,8 +677,11 @@ class GaitlabApp:
             )
             duty = " ".join(f"{d:.2f}" for d in m.duty_factor)
             lines.append(
-                f"measured: lift-off lead vs LF {offsets} · duty {duty} · period {m.period * 1000:.0f} ms"
+                f"measured: lift-off lead vs LF {offsets} · duty {duty} · cycle {1.0 / m.period:.2f} Hz (period {m.period * 1000:.0f} ms)"
             )
+            if self._measured_period is None or abs(m.period - self._measured_period) > 1e-4:
+                self._measured_period = m.period
+                self._update_cycle_text()
         if snap.ik_failures:
             lines.append(
                 f"⚠ {snap.ik_failures} ticks with an unreachable foot target (held at the last good one)"
@@ -703,13 +704,7 @@ class GaitlabApp:
             self._link_md.content = stats or "no statistics yet"
 
     def _update_plots(self) -> None:
-        t, phase, stance = self.runner.history()
-        if len(t) < 2:
-            return
-        step = max(1, len(t) // 300)  # at most ~300 points per series
-        t, phase, stance = t[::step], phase[::step], stance[::step]
-        self._phase_plot.data = (t, *(phase[:, k] for k in range(4)))
-        self._gait_plot.data = (t, *(k + 0.8 * stance[:, k] for k in range(4)))
+        self.plots.update(*self.runner.history())
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -746,6 +741,7 @@ class GaitlabApp:
             return
         self._stop.set()
         self._render_thread.join(timeout=2.0)
+        self.tune.tuning.close()
         self.runner.stop()
         try:
             self.runner.backend.estop()

@@ -39,6 +39,11 @@ GRID_SIZE = 8.0
 """Side of the ground grid [m]; it moves along in whole metres as the robot walks."""
 PATH_POINTS = 2000
 """Body path samples kept (one per rendered frame that moved)."""
+FLOOR_COLOR = (196, 204, 214)
+"""RGB of the floor: a blue-grey that dark (A1, Aliengo) and white (Mini Cheetah) robots both
+stand out from."""
+SKY = np.linspace((232, 238, 246), (176, 188, 204), 64).astype(np.uint8)[:, None, :].repeat(4, 1)
+"""(64, 4, 3) background image: a vertical gradient, pale at the top."""
 
 
 def _degenerate(geometry: ET.Element) -> bool:
@@ -98,8 +103,18 @@ class RobotScene:
         self._server = server
         scene = server.scene
         scene.configure_default_lights(cast_shadow=False)
+        # A tinted floor under a pale sky: white robots (Mini Cheetah) stand out from both.
+        scene.set_background_image(SKY, format="png")
         self._grid = scene.add_grid(
-            "/grid", width=GRID_SIZE, height=GRID_SIZE, cell_size=0.25, plane="xy"
+            "/grid",
+            width=GRID_SIZE,
+            height=GRID_SIZE,
+            cell_size=0.25,
+            plane="xy",
+            plane_color=FLOOR_COLOR,
+            plane_opacity=1.0,
+            cell_color=(160, 170, 182),
+            section_color=(110, 120, 134),
         )
         self.base = scene.add_frame("/robot", show_axes=False)
         self.urdf = ViserUrdf(server, load_visual_urdf(model.urdf_path), root_node_name="/robot")

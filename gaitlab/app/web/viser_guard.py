@@ -26,6 +26,9 @@ never silently unguarded):
    during page loads (seen in a 5-minute soak). The buffers' events are replaced by one that
    ignores ``set()`` off the event loop's thread; the ``call_soon_threadsafe`` wake-up viser
    schedules right after (or at the end of an atomic block) still wakes the sender.
+4. **The upload notice** (:func:`hide_upload_notice`). viser's page announces every finished
+   upload with "File uploaded successfully", also beside gaitlab's rejection of the file; the
+   notice is closed by its id, from the transfer uuid recorded in (2).
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ from gaitlab.errors import GaitlabError
 __all__ = [
     "bound_addresses",
     "check_port",
+    "hide_upload_notice",
     "install",
     "policy_of",
     "protect_messages",
@@ -66,6 +70,8 @@ log = logging.getLogger(__name__)
 
 _lock = threading.Lock()
 _policies: dict[int, AccessPolicy] = {}
+_uploads: dict[tuple[int, int, str], str] = {}
+"""(server id, client id, upload button uuid) -> transfer uuid of that button's newest upload."""
 _refusals: dict[int, int] = {}
 _serving: dict[int, Any] = {}
 
@@ -244,7 +250,12 @@ def protect_messages(server: viser.ViserServer, *, max_upload_bytes: int, notify
     that browser. Nothing the message would have changed is changed."""
     websock = server._websock_server
 
-    def vet(message: Any) -> str | None:
+    def vet(client_id: int, message: Any) -> str | None:
+        if isinstance(message, viser_messages.FileTransferStartUpload):
+            with _lock:
+                _uploads[(id(server), client_id, message.source_component_uuid)] = (
+                    message.transfer_uuid
+                )
         if (
             isinstance(message, viser_messages.FileTransferStartUpload)
             and message.size_bytes > max_upload_bytes
@@ -257,7 +268,7 @@ def protect_messages(server: viser.ViserServer, *, max_upload_bytes: int, notify
 
     def wrap(dispatch: Callable[..., Any]) -> Callable[..., Any]:
         async def guarded(client_id: int, message: Any) -> None:
-            reason = vet(message)
+            reason = vet(client_id, message)
             if reason is None:
                 try:
                     result = dispatch(client_id, message)
@@ -279,6 +290,23 @@ def protect_messages(server: viser.ViserServer, *, max_upload_bytes: int, notify
         connection._handle_incoming_message = wrap(connection._handle_incoming_message)
 
     websock.on_client_connect(on_connection)
+
+
+def hide_upload_notice(server: viser.ViserServer, client: viser.ClientHandle, button: Any) -> None:
+    """Close the "File uploaded successfully" notice viser's page shows for the newest upload
+    of ``button`` (an upload button handle) in ``client``'s browser.
+
+    The page names that notice ``"upload-" + transfer uuid`` (viser 1.1, ``UploadButton.tsx``)
+    and the transfer uuid comes with the upload's first message, which
+    :func:`protect_messages` records. Used when gaitlab rejects the file: the rejection is then
+    the only word the user sees about it.
+    """
+    with _lock:
+        transfer = _uploads.pop((id(server), client.client_id, button._impl.uuid), None)
+    if transfer is not None:
+        client._websock_connection.queue_message(
+            viser_messages.RemoveNotificationMessage(uuid=f"upload-{transfer}")
+        )
 
 
 # -- starting a guarded server --------------------------------------------------------------

@@ -1,0 +1,110 @@
+"""The Status tab's live plots: oscillator phases and the gait diagram, one row per leg.
+
+What the issue found and what this does instead:
+
+* old and new history were drawn together after Reset (a 0-320 s axis with lines across): the
+  runner clears its history on reset, and :meth:`LegPlots.clear` drops everything before a gait
+  switch, so a plot shows one run of one gait;
+* plot time did not match the status line: the runner records the backend's time, the same
+  ``t`` as the status line;
+* in trot two of four traces hid under the others (diagonal legs have equal phases): every leg
+  has its own row (RF at the bottom), phases scaled into the row, stance bars filled down to the
+  row's base (uPlot ``fillTo``) so fills never cover each other;
+* legend values always read "--" (uPlot shows values under the cursor only): uPlot's legend is
+  off and an HTML legend under each plot shows every leg's newest value, refreshed with the data.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from typing import Any
+
+import numpy as np
+import viser
+
+from gaitlab.core.legs import LEG_NAMES
+
+__all__ = ["LEG_STROKES", "LegPlots", "MAX_POINTS"]
+
+LEG_STROKES = ("#e6503c", "#3c8ce6", "#f0aa28", "#5abe5a")
+"""Trace colour per leg (RF, LF, RH, LH), the scene's leg colours."""
+MAX_POINTS = 300
+"""Points per series sent to the browser (the history is thinned to this)."""
+ROW_HALF_HEIGHT = 0.42
+"""Half the height of a leg's row used by its phase trace (rows are 1 apart)."""
+STANCE_BAR = 0.8
+"""Height of a stance bar in the gait diagram (rows are 1 apart)."""
+
+
+def _legend(title: str, values: list[str]) -> str:
+    cells = " ".join(
+        f'<span style="color:{c};font-weight:600">■ {n}</span> {html.escape(v)}'
+        for n, c, v in zip(LEG_NAMES, LEG_STROKES, values, strict=True)
+    )
+    return f'<div style="font-size:0.8em;padding:0 0.6em 0.6em">{title}: {cells}</div>'
+
+
+def _plot(gui: viser.GuiApi, title: str, *, fill: bool) -> Any:
+    series = []
+    for k, (name, colour) in enumerate(zip(LEG_NAMES, LEG_STROKES, strict=True)):
+        s: dict[str, Any] = {"label": name, "stroke": colour, "width": 1.5}
+        if fill:
+            s.update(fill=colour + "88", fillTo=float(k), width=1.0)
+        series.append(s)
+    return gui.add_uplot(
+        data=_empty(),
+        series=({"label": "t [s]"}, *series),
+        scales={"x": {"time": False, "auto": True}, "y": {"auto": False, "range": [-0.1, 4.1]}},
+        legend={"show": False},
+        title=title,
+        aspect=2.0,
+    )
+
+
+def _empty() -> tuple[np.ndarray, ...]:
+    """Two points with no values: an empty plot (uPlot needs at least two x values)."""
+    return (np.array([0.0, 1e-3]), *(np.full(2, np.nan) for _ in LEG_NAMES))
+
+
+class LegPlots:
+    """The two plots and their legends; build inside the Status tab's context."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self.phase_plot = _plot(
+            gui, "Oscillator phase per leg (row: -π bottom … π top)", fill=False
+        )
+        self.phase_legend = gui.add_html(_legend("phase", ["--"] * 4))
+        self.gait_plot = _plot(gui, "Gait diagram: stance bars per leg, RF bottom", fill=True)
+        self.gait_legend = gui.add_html(_legend("now", ["--"] * 4))
+        self._since = -math.inf
+
+    def clear(self, since: float) -> None:
+        """Forget the history before backend time ``since`` [s] (reset, gait switch)."""
+        self._since = since
+        self.phase_plot.data = _empty()
+        self.gait_plot.data = _empty()
+
+    @property
+    def since(self) -> float:
+        """Backend time [s] from which history is plotted."""
+        return self._since
+
+    def update(self, t: np.ndarray, phase: np.ndarray, stance: np.ndarray) -> None:
+        """Plot the history: times (T,) [s], phases (T, 4) [rad], stance flags (T, 4)."""
+        keep = t >= self._since
+        t, phase, stance = t[keep], phase[keep], stance[keep]
+        if len(t) < 2:
+            return
+        step = max(1, len(t) // MAX_POINTS)
+        t, phase, stance = t[::step], phase[::step], stance[::step]
+        rows = np.arange(len(LEG_NAMES), dtype=float) + 0.5
+        lifted = rows + ROW_HALF_HEIGHT * phase / math.pi
+        bars = rows - 0.5 + STANCE_BAR * stance
+        self.phase_plot.data = (t, *lifted.T)
+        self.gait_plot.data = (t, *bars.T)
+        newest = phase[-1]
+        self.phase_legend.content = _legend("phase", [f"{v:+.2f} rad" for v in newest])
+        self.gait_legend.content = _legend(
+            f"t {t[-1]:.1f} s", ["stance" if s else "swing" for s in stance[-1]]
+        )

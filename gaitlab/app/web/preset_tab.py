@@ -1,0 +1,202 @@
+"""The Presets tab: load, save, download and upload parameter sets (a part of
+:class:`~gaitlab.app.web.app.GaitlabApp`, kept in its own module).
+
+A preset's values are kept as saved (SI units), with one exception: a bundled preset's body
+height (0.27 m, the paper's A1 value) becomes the robot's standing height, since the bundled
+presets describe a gait, not a robot (:meth:`PresetTab.load_preset`). A user preset or an upload
+whose body height the robot cannot stand at is refused with the reason. A rejected upload lists
+every problem of the file at once (:mod:`gaitlab.app.web.upload`), and viser's own "File
+uploaded successfully" notice is closed beside it.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import viser
+
+from gaitlab.app.web import viser_guard
+from gaitlab.app.web.callbacks import guarded
+from gaitlab.app.web.upload import upload_problems
+from gaitlab.core.params import GaitParams
+from gaitlab.errors import GaitlabError, PresetError
+from gaitlab.robot.presets import (
+    Preset,
+    PresetExistsError,
+    check_preset_name,
+    preset_from_json,
+    preset_to_json,
+)
+
+if TYPE_CHECKING:
+    from gaitlab.app.web.app import GaitlabApp
+
+__all__ = ["PresetTab"]
+
+log = logging.getLogger(__name__)
+
+
+class PresetTab:
+    """The Presets tab's widgets and callbacks; mixed into :class:`GaitlabApp`, whose
+    parameters, control lock and error display it uses."""
+
+    def _build_presets_tab(self: GaitlabApp, gui: viser.GuiApi, preset_name: str) -> None:
+        self._preset_dd = gui.add_dropdown(
+            "Preset",
+            tuple(self.presets.names()),
+            initial_value=preset_name
+            if preset_name in self.presets.names()
+            else self.presets.names()[0],
+        )
+        self._load_btn = gui.add_button("Load preset")
+        self._load_btn.on_click(self._on_load)
+        self._name_txt = gui.add_text("Save as", initial_value="my_gait")
+        self._save_btn = gui.add_button("Save preset")
+        self._save_btn.on_click(self._on_save)
+        self._download_btn = gui.add_button("Download current as file", icon=viser.Icon.DOWNLOAD)
+        self._download_btn.on_click(self._on_download)
+        self._upload_btn = gui.add_upload_button(
+            "Upload preset file", icon=viser.Icon.UPLOAD, mime_type="application/json"
+        )
+        self._upload_btn.on_upload(self._on_upload)
+        self._preset_md = gui.add_markdown("")
+
+    def load_preset(self: GaitlabApp, client_id: int | None, preset: Preset) -> None:
+        """Switch to ``preset`` (the gait moves to it smoothly: the oscillators are not reset).
+
+        A preset's values are kept as saved (SI), with one exception: a bundled preset's body
+        height (0.27 m, the paper's A1 value) becomes this robot's standing height, since the
+        bundled presets describe a gait, not a robot. A user preset whose body height this robot
+        cannot stand at is refused with the reason (nothing changes).
+        """
+        self._require_control(client_id)
+        params, note = self._for_this_robot(preset)
+        self._set_params(lambda _p: params)
+        self._preset_md.content = f"Loaded **{preset.name}**. {preset.description}{note}"
+
+    def _for_this_robot(self: GaitlabApp, preset: Preset) -> tuple[GaitParams, str]:
+        """``preset``'s parameters on this robot, and a note on what was adapted."""
+        bundled = self.presets.is_bundled(preset.name) and Path(preset.source) == (
+            self.presets.path_of(preset.name)
+        )
+        if not bundled:  # a user preset, an upload (even one named "trot"), a file
+            return preset.params, ""
+        height = self.ranges.standing_height
+        note = (
+            f" Body height {height:.3f} m: the {self.model.name}'s standing height (bundled "
+            f"presets give the gait; their {preset.params.body_height:.2f} m is the A1's)."
+        )
+        return preset.params.replace(body_height=height), note
+
+    def _adopt_standing_height(self: GaitlabApp, preset_name: str) -> None:
+        """Started on a bundled preset as it is: stand at this robot's height instead of the
+        preset's A1 value (see :meth:`load_preset`)."""
+        try:
+            preset = self.presets.load(preset_name)
+        except GaitlabError:
+            return
+        if self.runner.params != preset.params:
+            return  # the caller chose other values (--set, a file, code): keep them
+        params, note = self._for_this_robot(preset)
+        if params != self._params:
+            self.runner.set_params(params)
+            # Stand up to the new height from the start (the runner's first pose was for the
+            # old one; switching heights as the gait starts would kick the robot).
+            self.runner.reset()
+            self._params = params
+            log.info("preset %s:%s", preset.name, note)
+
+    @guarded
+    def _on_load(self: GaitlabApp, event: viser.GuiEvent) -> None:
+        try:
+            self.load_preset(event.client.client_id, self.presets.load(self._preset_dd.value))
+        except GaitlabError as exc:
+            self._show_error(str(exc), event.client.client_id, where=self._preset_md)
+
+    @guarded
+    def _on_save(self: GaitlabApp, event: viser.GuiEvent) -> None:
+        client = event.client
+        name = str(self._name_txt.value).strip()
+        try:
+            check_preset_name(name)
+            preset = Preset(
+                name, self._params, f"saved from the gaitlab web app ({self.model.name})"
+            )
+            try:
+                self.presets.save(preset)
+            except PresetExistsError:
+                self._confirm_overwrite(client, preset)
+                return
+            self._preset_saved(name)
+        except GaitlabError as exc:
+            self._show_error(str(exc), client.client_id, where=self._preset_md)
+
+    def _confirm_overwrite(self: GaitlabApp, client: viser.ClientHandle, preset: Preset) -> None:
+        with client.gui.add_modal(f"Overwrite preset '{preset.name}'?") as modal:
+            client.gui.add_markdown(f"A preset named **{preset.name}** exists. Replace it?")
+            yes = client.gui.add_button("Overwrite", color="red")
+            no = client.gui.add_button("Cancel")
+
+            @yes.on_click
+            def _(_e: viser.GuiEvent) -> None:
+                modal.close()
+                try:
+                    self.presets.save(preset, overwrite=True)
+                    self._preset_saved(preset.name)
+                except GaitlabError as exc:
+                    self._show_error(str(exc), client.client_id, where=self._preset_md)
+
+            no.on_click(lambda _e: modal.close())
+
+    def _preset_saved(self: GaitlabApp, name: str) -> None:
+        self._preset_dd.options = tuple(self.presets.names())
+        self._preset_dd.value = name
+        self._preset_md.content = f"Saved **{name}** to `{self.presets.user_dir}`."
+
+    @guarded
+    def _on_download(self: GaitlabApp, event: viser.GuiEvent) -> None:
+        name = str(self._name_txt.value).strip() or "gaitlab_preset"
+        try:
+            check_preset_name(name)
+        except PresetError:
+            name = "gaitlab_preset"
+        text = preset_to_json(
+            Preset(name, self._params, f"downloaded from gaitlab ({self.model.name})")
+        )
+        event.client.send_file_download(f"{name}.json", text.encode(), save_immediately=True)
+
+    @guarded
+    def _on_upload(self: GaitlabApp, event: viser.GuiEvent) -> None:
+        upload = event.target.value
+        client_id = event.client.client_id if event.client else None
+        stem = upload.name.rsplit(".", 1)[0]
+        try:
+            preset = preset_from_json(
+                upload.content, source=upload.name, name=stem if stem else None
+            )
+        except GaitlabError as exc:
+            problems = upload_problems(upload.content, upload.name, exc)
+            listed = (
+                problems[0]
+                if len(problems) == 1
+                else "; ".join(f"({k}) {p}" for k, p in enumerate(problems, 1))
+            )
+            count = "1 problem" if len(problems) == 1 else f"{len(problems)} problems"
+            if event.client is not None:
+                viser_guard.hide_upload_notice(self.server, event.client, self._upload_btn)
+            self._show_error(
+                f"Upload rejected, nothing changed ({count}): {listed}",
+                client_id,
+                where=self._preset_md,
+            )
+            return
+        try:
+            self.load_preset(client_id, preset)
+        except GaitlabError as exc:
+            if event.client is not None:
+                viser_guard.hide_upload_notice(self.server, event.client, self._upload_btn)
+            self._show_error(
+                f"Upload rejected, nothing changed: {exc}", client_id, where=self._preset_md
+            )

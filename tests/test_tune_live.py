@@ -1,0 +1,226 @@
+"""Tuning from the page: the background run (LiveTuning), the Tune tab's wiring, and a real
+browser that starts a run, sees the trials arrive and applies the best.
+
+Episodes run in-process here (InlineExecutor) and are as short as the tuner allows (1 s of gait,
+one episode per trial), so a run of a few trials takes seconds.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from gaitlab.app.runner import Runner
+from gaitlab.app.web import GaitlabApp
+from gaitlab.backends.kinematic import KinematicBackend
+from gaitlab.errors import GaitlabError
+from gaitlab.robot.catalog import load_robot
+from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.presets import PresetLibrary
+from gaitlab.tune.executors import InlineExecutor
+from gaitlab.tune.live import LiveTuning, page_workers
+from gaitlab.tune.request import make_config
+
+pytest.importorskip("pybullet")
+pytest.importorskip("optuna")
+
+SHORT = {"trials": 3, "seconds": 1.0, "seeds": 1}
+
+
+def wait_for(condition, timeout=120.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def a1():
+    return load_robot("a1")
+
+
+def small_config(a1, **changes):
+    options = {**SHORT, **changes}
+    start = PresetLibrary().load("trot")
+    return make_config(
+        robot="a1",
+        model=a1,
+        start=start,
+        objective=options.pop("objective", "speed"),
+        space=options.pop("space", ["stride_length=0.04:0.1"]),
+        fixed=options.pop("fixed", ["omega_sw", "beta", "stride_height", "body_height"]),
+        **options,
+    )
+
+
+def test_page_workers_leave_a_core_for_the_control_loop(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert page_workers() == 1 and page_workers(8) == 1
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert page_workers() == 7 and page_workers(3) == 3 and page_workers(0) == 1
+
+
+def test_a_run_in_the_background_reports_every_trial_and_the_best(a1):
+    changes = []
+    tuning = LiveTuning(
+        make_executor=lambda _n: InlineExecutor(), on_change=lambda: changes.append(1)
+    )
+    config = small_config(a1)
+    tuning.start(config)
+    assert tuning.snapshot().active
+    with pytest.raises(GaitlabError, match="stop it first"):
+        tuning.start(config)
+    assert tuning.join(120.0)
+    state = tuning.snapshot()
+    assert state.status == "done" and not state.active
+    assert [r.number for r in state.rows] == [0, 1, 2]
+    assert state.trials_done == 3 and state.baseline is not None
+    assert state.best is not None and state.best.values is not None
+    best_speed = max(r.values[0] for r in state.rows if r.values)
+    assert state.best.values[0] == best_speed
+    # The best parameters are the start with the tuned value put in, nothing else changed.
+    assert state.best_params == config.start.params.replace(**state.best.params)
+    assert len(changes) >= 4  # start, each trial, the end
+
+
+def test_stop_ends_the_run_and_marks_it_stopped(a1):
+    tuning = LiveTuning(make_executor=lambda _n: InlineExecutor())
+    tuning.start(small_config(a1, trials=50))
+    wait_for(lambda: tuning.snapshot().rows, what="a first trial")
+    tuning.stop()
+    assert tuning.join(60.0)
+    state = tuning.snapshot()
+    assert state.status == "stopped" and len(state.rows) < 50
+
+
+# ------------------------------------------------------------------ the Tune tab's wiring
+
+
+@pytest.fixture(scope="module")
+def app(a1, tmp_path_factory):
+    runner = Runner(GaitGenerator(a1), KinematicBackend(a1))
+    library = PresetLibrary(user_dir=tmp_path_factory.mktemp("presets"))
+    app = GaitlabApp(runner, port=0, presets=library, tune_executor=lambda _n: InlineExecutor())
+    yield app
+    app.close()
+
+
+def configure(panel, **values):
+    panel.trials.value = str(values.get("trials", 2))
+    panel.seconds.value = str(values.get("seconds", 1.0))
+    panel.seeds.value = str(values.get("seeds", 1))
+    for name, box in panel.tuned.items():
+        box.value = name == "stride_length"
+    panel.ranges["stride_length"].value = values.get("range", "0.04:0.1")
+
+
+@pytest.mark.parametrize(
+    ("range_text", "message"),
+    [
+        ("0.1:0.04", "LO must be smaller"),
+        ("abc", "expected NAME=LO:HI"),
+        ("0:5", "outside the range"),
+    ],
+)
+def test_a_bad_range_is_refused_and_nothing_starts(app, range_text, message):
+    configure(app.tune, range=range_text)
+    app.tune._on_start(_event(client_id=1))
+    assert message in app.tune.result_md.content
+    assert app.tune.tuning.snapshot().status in ("idle", "done", "stopped")
+
+
+@pytest.mark.parametrize(
+    ("box", "text", "message"),
+    [
+        ("trials", "1e9", "not a whole number in 1..1000"),
+        ("trials", "2.5", "not a whole number"),
+        ("seeds", "abc", "is not a number"),
+        ("seconds", "0.1.2", "is not a number"),
+        ("target_speed", "", "nothing typed"),
+    ],
+)
+def test_a_number_that_is_not_exactly_typed_is_refused(app, box, text, message):
+    configure(app.tune)
+    getattr(app.tune, box).value = text
+    app.tune._on_start(_event(client_id=1))
+    assert message in app.tune.result_md.content
+    assert not app.tune.tuning.snapshot().active
+
+
+def test_a_read_only_browser_cannot_start(app):
+    configure(app.tune)
+    app.lock.take(7)
+    try:
+        with pytest.raises(GaitlabError, match="read-only"):
+            app.tune.start(8)
+    finally:
+        app.lock.release(7)
+
+
+def test_the_tab_runs_tries_the_best_and_saves_it(app):
+    configure(app.tune)
+    before = app.params
+    with pytest.raises(GaitlabError, match="no complete trial"):
+        app.tune.try_best(1)
+    app.tune.start(1)
+    assert app.tune.tuning.join(120.0)
+    state = app.tune.tuning.snapshot()
+    assert state.status == "done" and state.best_params is not None
+    assert "| # | speed" in app.tune.table_md.content
+    assert "done" in app.tune.status_md.content
+    assert not app.tune.try_btn.disabled and app.tune.start_btn.disabled is False
+    x, y, best = app.tune.plot.data
+    assert list(x) == [r.number for r in state.rows] and best[-1] == max(v for v in y if v == v)
+
+    applied = app.tune.try_best(1)
+    assert app.params == applied == state.best_params
+    assert applied.gait == before.gait  # only the tuned parameter changed
+    assert applied.replace(stride_length=before.stride_length) == before
+
+    assert app.tune.save_best("tuned_trot") == "tuned_trot"
+    assert app.presets.load("tuned_trot").params == applied
+    with pytest.raises(GaitlabError, match="exists"):
+        app.tune.save_best("tuned_trot")
+    with pytest.raises(GaitlabError):
+        app.tune.save_best("../escape")
+
+
+class _event:  # what viser passes to a callback
+    def __init__(self, client_id):
+        self.client = type("Client", (), {"client_id": client_id})()
+
+
+# ------------------------------------------------------------------ in a real browser
+
+
+def test_in_the_browser_a_run_shows_its_trials_and_the_best_is_applied(app):
+    pytest.importorskip("playwright.sync_api")
+    from gaitlab.app.web.browser import CHROMIUM, headless_page
+
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("Debian chromium is not installed")
+    configure(app.tune, trials=2)
+    if app.lock.holder is not None:
+        app.lock.release(app.lock.holder)
+    with headless_page(app, timeout=120.0) as page:
+        # Software WebGL is slow: wait until the page has built the panel (the meshes load
+        # meanwhile), and keep the scene still while the page is clicked.
+        page.wait_for_selector(f'[id="{app.panel.handles["stride_length"]._impl.uuid}"]')
+        app.pause_rendering()
+        page.get_by_role("tab", name="Tune", exact=True).click()
+        page.get_by_role("button", name="Start tuning").click()
+        wait_for(lambda: app.tune.tuning.snapshot().status == "done", what="the run to end")
+        best = app.tune.tuning.snapshot().best
+        assert best is not None
+        # The table of trials reaches the page, the best one marked.
+        page.get_by_text("best", exact=True).first.wait_for(timeout=60_000)
+        page.get_by_role("button", name="Try best on the robot").click()
+        wait_for(
+            lambda: app.params == app.tune.tuning.snapshot().best_params,
+            what="the best parameters in force",
+        )
+        page.get_by_text("The robot walks with the best parameters found.").wait_for()
