@@ -27,6 +27,7 @@ from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.presets import PresetLibrary
+from gaitlab.tune.executors import InlineExecutor
 
 playwright = pytest.importorskip("playwright.sync_api")
 if not os.path.exists(CHROMIUM):
@@ -77,7 +78,10 @@ def app(tmp_path_factory):
     model = load_robot("a1")
     runner = Runner(GaitGenerator(model), TippingBackend(model))
     library = PresetLibrary(user_dir=tmp_path_factory.mktemp("user_presets"))
-    app = GaitlabApp(runner, port=0, presets=library)
+    # Tuning episodes run in this process (one PyBullet), not in worker processes.
+    app = GaitlabApp(
+        runner, port=0, presets=library, tune_executor=lambda _workers: InlineExecutor()
+    )
     yield app
     app.close()
 
@@ -239,3 +243,22 @@ def test_screenshot_for_the_readme_can_be_made(app, page, tmp_path):
     capture(page, out)
     assert out.stat().st_size > 20_000
     assert page.get_by_text("Software WebGL rendering detected").count() == 0
+
+
+def test_a_tuning_run_shows_its_trials_and_the_best_is_applied(app, page):
+    """The Tune tab: Start in the page, the trials and the best reach the page, "Try best"
+    puts the best parameters in force."""
+    tune = app.tune
+    tune.trials.value, tune.seconds.value, tune.seeds.value = "2", "1", "1"
+    for name, box in tune.tuned.items():
+        box.value = name == "stride_length"
+    tune.ranges["stride_length"].value = "0.04:0.1"
+    app.pause_rendering()
+    open_tab(page, "Tune")
+    page.get_by_role("button", name="Start tuning").click()
+    wait_for(lambda: tune.tuning.snapshot().status == "done", timeout=180, what="the run")
+    assert tune.tuning.snapshot().best is not None
+    page.get_by_text("best", exact=True).first.wait_for(timeout=TIMEOUT_MS)  # the table
+    page.get_by_role("button", name="Try best on the robot").click()
+    wait_for(lambda: app.params == tune.tuning.snapshot().best_params, what="the best in force")
+    page.get_by_text("The robot walks with the best parameters found.").wait_for()

@@ -105,6 +105,7 @@ def test_bench_prints_json_with_the_required_keys(capsys):
     assert figures["batch_ns_per_robot"] == pytest.approx(
         figures["batch_tick_ms"] * 1e6 / 4096, rel=0.01
     )
+    assert figures["startup_s"] > 0 and "jit_compile_s" not in figures  # no cold compile
 
 
 def test_presets_listing_and_help(capsys):

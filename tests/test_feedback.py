@@ -384,9 +384,10 @@ def test_feedback_gains_are_refused_without_an_orientation_measurement(a1):
 
 
 def test_a_serial_robot_without_an_imu_refuses_the_feedback(make_emulator, make_backend):
-    """The real path: the firmware emulator reports no IMU, so the telemetry has no valid
-    orientation and the gains are refused with the reason."""
-    emulator = make_emulator(imu=False)
+    """The real path: the firmware emulator without a simulated body has no IMU (hobby servos
+    alone), so the telemetry has no valid orientation and the gains are refused with the
+    reason."""
+    emulator = make_emulator()
     backend = make_backend(emulator.device)
     runner = Runner(GaitGenerator(backend.model), backend)
     runner.step()

@@ -1,5 +1,6 @@
-"""Tuning from the page: the background run (LiveTuning), the Tune tab's wiring, and a real
-browser that starts a run, sees the trials arrive and applies the best.
+"""Tuning from the page: the background run (LiveTuning) and the Tune tab's wiring (the real
+browser test, which starts a run, sees the trials arrive and applies the best, is in
+tests/test_browser.py, sharing its page).
 
 Episodes run in-process here (InlineExecutor) and are as short as the tuner allows (1 s of gait,
 one episode per trial), so a run of a few trials takes seconds.
@@ -113,6 +114,7 @@ def configure(panel, **values):
     panel.trials.value = str(values.get("trials", 2))
     panel.seconds.value = str(values.get("seconds", 1.0))
     panel.seeds.value = str(values.get("seeds", 1))
+    panel.target_speed.value = "0.3"
     for name, box in panel.tuned.items():
         box.value = name == "stride_length"
     panel.ranges["stride_length"].value = values.get("range", "0.04:0.1")
@@ -192,35 +194,3 @@ def test_the_tab_runs_tries_the_best_and_saves_it(app):
 class _event:  # what viser passes to a callback
     def __init__(self, client_id):
         self.client = type("Client", (), {"client_id": client_id})()
-
-
-# ------------------------------------------------------------------ in a real browser
-
-
-def test_in_the_browser_a_run_shows_its_trials_and_the_best_is_applied(app):
-    pytest.importorskip("playwright.sync_api")
-    from gaitlab.app.web.browser import CHROMIUM, headless_page
-
-    if not os.path.exists(CHROMIUM):
-        pytest.skip("Debian chromium is not installed")
-    configure(app.tune, trials=2)
-    if app.lock.holder is not None:
-        app.lock.release(app.lock.holder)
-    with headless_page(app, timeout=120.0) as page:
-        # Software WebGL is slow: wait until the page has built the panel (the meshes load
-        # meanwhile), and keep the scene still while the page is clicked.
-        page.wait_for_selector(f'[id="{app.panel.handles["stride_length"]._impl.uuid}"]')
-        app.pause_rendering()
-        page.get_by_role("tab", name="Tune", exact=True).click()
-        page.get_by_role("button", name="Start tuning").click()
-        wait_for(lambda: app.tune.tuning.snapshot().status == "done", what="the run to end")
-        best = app.tune.tuning.snapshot().best
-        assert best is not None
-        # The table of trials reaches the page, the best one marked.
-        page.get_by_text("best", exact=True).first.wait_for(timeout=60_000)
-        page.get_by_role("button", name="Try best on the robot").click()
-        wait_for(
-            lambda: app.params == app.tune.tuning.snapshot().best_params,
-            what="the best parameters in force",
-        )
-        page.get_by_text("The robot walks with the best parameters found.").wait_for()

@@ -253,7 +253,8 @@ def run_bench(
     figures: dict[str, float | int | str] = {}
     if "generator" in sections:
         figures.update(bench_generator(model, quick=quick))
-        figures.update(bench_jit_compile())
+        if not quick:  # a cold compile takes tens of seconds: not part of the smoke test
+            figures.update(bench_jit_compile())
         figures.update(bench_startup(model.name))
     if "sim" in sections:
         figures.update(bench_simulation(model, quick=quick))
