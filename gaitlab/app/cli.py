@@ -104,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
         "JSON object.",
     )
     bench.add_argument("--robot", default="a1", metavar="NAME|PATH", help="robot (default a1)")
-    bench.add_argument("--quick", action="store_true", help="fewer repetitions, no cold JIT compile (smoke test)")
+    bench.add_argument(
+        "--quick", action="store_true", help="fewer repetitions, no cold JIT compile (smoke test)"
+    )
     bench.add_argument(
         "--only",
         action="append",
