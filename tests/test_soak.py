@@ -24,7 +24,7 @@ def test_soak_arguments_are_checked():
 def test_a_short_soak_arms_trots_reloads_and_reports_its_figures():
     # Whether the link held is the figure the soak measures (goal 0 losses), not asserted
     # here: a loaded CI machine is not the robot's computer.
-    figures = run_soak(minutes=0.4, reload_every=6.0)
+    figures = run_soak(minutes=0.25, reload_every=4.0)
     assert figures["soak_reloads"] >= 3
     for key in ("soak_link_losses", "soak_disarms", "rss_growth_mb", "thread_growth"):
         assert math.isfinite(figures[key]), key

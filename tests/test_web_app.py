@@ -111,6 +111,10 @@ def test_a_bundled_preset_stands_at_the_robots_height_a_user_preset_keeps_its_va
 )
 def test_each_widget_changes_the_runners_parameters(app, name, widget_value, expected):
     edit(app, name, widget_value)
+    if isinstance(expected, str):  # a choice: equal, not approximately
+        assert getattr(app.params, name) == expected
+        assert wait_for(lambda: getattr(app.runner.latest.params, name) == expected)
+        return
     assert getattr(app.params, name) == pytest.approx(expected, abs=0, rel=1e-15)
     assert wait_for(lambda: getattr(app.runner.latest.params, name) == pytest.approx(expected))
 

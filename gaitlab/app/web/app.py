@@ -653,13 +653,14 @@ class GaitlabApp(PresetTab):
         view = describe_status(
             snap, backend.status, needs_arming=backend.needs_arming, odometry=self._odometry_note
         )
-        previous, self._status_view = self._status_view, view
+        previous = self._status_view
         if previous is not None and previous.markdown == view.markdown:
             return
         self._state_md.content = view.markdown
         if previous is None or previous.action != view.action:
             self._action_btn.label = view.action.value
             self._action_btn.color = ACTION_COLORS[view.action]
+        self._status_view = view  # published last: whoever reads it sees the widgets updated
 
     def _update_status(self, snap: RunnerSnapshot) -> None:
         lines = [
