@@ -10,6 +10,7 @@ detection (which runs only for backends with physics) can be seen on the page.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -82,6 +83,9 @@ def app(tmp_path_factory):
     app = GaitlabApp(
         runner, port=0, presets=library, tune_executor=lambda _workers: InlineExecutor()
     )
+    # Software WebGL draws the robot's meshes and the grid at about 1 frame/s with both cores
+    # busy, which slows every other step: only the test that looks at the 3D view shows them.
+    app.scene.show_meshes(False)
     yield app
     app.close()
 
@@ -91,6 +95,15 @@ def page(app):
     with headless_page(app, timeout=TIMEOUT_MS / 1000, accept_downloads=True) as page:
         page.wait_for_selector(f'[id="{uid(app.panel.handles["stride_length"])}"]')
         yield page
+
+
+@contextlib.contextmanager
+def meshes_shown(app):
+    app.scene.show_meshes(True)
+    try:
+        yield
+    finally:
+        app.scene.show_meshes(False)
 
 
 def uid(handle) -> str:
@@ -107,7 +120,10 @@ def box_input(page, handle):
 
 
 def test_page_loads_the_robot_is_drawn_and_the_status_line_is_in_view(app, page, tmp_path):
+    """Also the README's picture: it comes from the same page (gaitlab.app.web.screenshot)."""
     from PIL import Image
+
+    from gaitlab.app.web.screenshot import SOFTWARE_GL_NOTICE, capture
 
     frames = app.frames
     wait_for(lambda: app.frames > frames + 30, what="rendered frames")
@@ -115,16 +131,19 @@ def test_page_loads_the_robot_is_drawn_and_the_status_line_is_in_view(app, page,
     shot = Path(os.environ.get("GAITLAB_SHOT_DIR", tmp_path)) / "page.png"
     # Software WebGL on a loaded machine can take many seconds to draw the meshes: poll.
     deadline = time.monotonic() + 90.0
-    while True:
-        page.screenshot(path=str(shot), timeout=2 * TIMEOUT_MS)
-        pixels = np.asarray(Image.open(shot).convert("RGB"), dtype=int)
-        scene = pixels[:, :850]  # left of the control panel
-        dark = (scene.max(axis=-1) < 90).mean()  # the A1's dark body and legs (grid is lighter)
-        if dark > 0.002 or time.monotonic() > deadline:
-            break
-        time.sleep(0.5)
+    with meshes_shown(app):
+        while True:
+            capture(page, shot, settle=0.0)
+            pixels = np.asarray(Image.open(shot).convert("RGB"), dtype=int)
+            scene = pixels[:, :850]  # left of the control panel
+            dark = (scene.max(axis=-1) < 90).mean()  # the A1's dark body and legs
+            if dark > 0.002 or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
     assert dark > 0.002, f"only {dark:.4%} dark pixels: robot not drawn?"
     assert (np.abs(np.diff(scene, axis=1)).sum(axis=-1) > 30).mean() > 0.01  # not a blank page
+    assert shot.stat().st_size > 20_000
+    assert page.get_by_text(SOFTWARE_GL_NOTICE).count() == 0
     # The status line and its one button sit above the tabs, whichever tab is open.
     open_tab(page, "Presets")
     page.get_by_text("walking").first.wait_for()
@@ -231,18 +250,6 @@ def test_a_fall_shows_in_the_status_line_with_the_reset_button(app, page):
     button.click()
     wait_for(lambda: app.runner.latest.mode != RunMode.FALLEN, what="reset after the fall")
     wait_for(lambda: button.inner_text() == "Pause", what="the button back to Pause")
-
-
-def test_screenshot_for_the_readme_can_be_made(app, page, tmp_path):
-    """The README's picture comes from the same page (see gaitlab.app.web.screenshot)."""
-    from gaitlab.app.web.screenshot import capture
-
-    open_tab(page, "Status")
-    app.resume_rendering()
-    out = Path(tmp_path) / "shot.png"
-    capture(page, out)
-    assert out.stat().st_size > 20_000
-    assert page.get_by_text("Software WebGL rendering detected").count() == 0
 
 
 def test_a_tuning_run_shows_its_trials_and_the_best_is_applied(app, page):

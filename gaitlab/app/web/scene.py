@@ -144,6 +144,8 @@ class RobotScene:
         self.preview: CyclePreview | None = None
         self._ghost: ViserUrdf | None = None
         self._ghost_poser: _JointPoser | None = None
+        self._ghost_wanted = True
+        self._meshes_shown = True
 
     def enable_ghost(self) -> None:
         """Show the commanded pose as a translucent second robot beside the measured one."""
@@ -161,8 +163,20 @@ class RobotScene:
         self._ghost_poser = _JointPoser.build(self._ghost, self.model)
 
     def show_ghost(self, visible: bool) -> None:
+        self._ghost_wanted = visible
         if self._ghost is not None:
-            self._ghost.show_visual = visible
+            self._ghost.show_visual = visible and self._meshes_shown
+
+    def show_meshes(self, visible: bool) -> None:
+        """Show or hide the robot's meshes, its ghost and the floor grid (the gait overlays
+        stay). A software-rendered browser (SwiftShader) draws the A1's 80k triangles and the
+        grid shader at about one frame per second with both cores busy; the tests that do not
+        look at the 3D view hide them (42 frames per second without)."""
+        self._meshes_shown = visible
+        self.urdf.show_visual = visible
+        self._grid.visible = visible
+        if self._ghost is not None:
+            self._ghost.show_visual = visible and self._ghost_wanted
 
     def set_preview(self, preview: CyclePreview) -> None:
         """Draw one full cycle of every foot's commanded trajectory (body frame)."""
