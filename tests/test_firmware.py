@@ -158,6 +158,43 @@ def test_full_command_rules():
     assert host.ack(p.ClearEstop()) == E.OK and host.fw.state == State.IDLE
 
 
+def test_calibration_while_holding_a_pose_is_accepted_only_if_it_clamps_nothing():
+    """Section 5.6: SET_LIMITS while ARMED or HOLD only when the held target and setpoint stay
+    within the new limits; SET_REST within the limits in every state; CONFIGURE never."""
+    host = armed()
+    held = Q0 + 0.1
+    for _ in range(4):  # reached at 2 rad/s well within 0.2 s
+        host.send(targets(held))
+        host.advance(0.05)
+    sent = p.decode_angles(targets(held).q)  # the held target, on the wire's grid
+    assert np.allclose(host.fw.setpoint, sent, atol=p.ANGLE_LSB)
+    speed = np.full(12, 2.0)
+    clamping = LOWER.copy()
+    clamping[4] = sent[4] + 2 * p.ANGLE_LSB  # the new lower limit above the held target
+    assert host.ack(p.SetLimits.from_radians(clamping, UPPER, speed)) == E.BAD_STATE
+    assert np.array_equal(
+        host.fw.lower, p.decode_angles(p.SetLimits.from_radians(LOWER, UPPER, speed).lower)
+    )
+    assert host.ack(p.SetLimits.from_radians(UPPER, LOWER, speed)) == E.INVALID_VALUE
+    # The upper limit exactly at the held target: accepted, nothing clamped, nothing moves.
+    narrower = sent.copy()
+    assert host.ack(p.SetLimits.from_radians(LOWER + 0.1, narrower, speed)) == E.OK
+    assert host.fw.state == State.ARMED and np.array_equal(host.fw.upper, sent)
+    host.send(targets(held))
+    tels = host.advance(0.03)
+    assert not any(t.faults & (Fault.TARGET_CLAMPED | Fault.SPEED_LIMITED) for t in tels)
+    assert np.allclose(host.fw.setpoint, sent, atol=p.ANGLE_LSB) and host.fw.state == State.ARMED
+    assert host.ack(p.SetRest.from_radians(sent + 0.05)) == E.INVALID_VALUE  # beyond the limit
+    assert host.ack(p.SetRest.from_radians(sent - 0.05)) == E.OK
+    assert np.allclose(host.fw.rest, sent - 0.05, atol=p.ANGLE_LSB)
+    assert host.ack(p.Configure()) == E.BAD_STATE
+    host.advance(0.15)  # no targets: HOLD, the same rule
+    assert host.fw.state == State.HOLD
+    assert host.ack(p.SetLimits.from_radians(clamping, UPPER, speed)) == E.BAD_STATE
+    assert host.ack(p.SetLimits.from_radians(LOWER, UPPER, speed)) == E.OK
+    assert host.fw.state == State.HOLD and host.fw.torque
+
+
 def test_nothing_moves_before_arm_and_arm_starts_from_the_measured_pose():
     host = ready()
     host.send(targets(Q0 + 0.2))

@@ -32,6 +32,7 @@ from gaitlab.serial.calibration import (
     load_calibration,
     save_calibration,
 )
+from gaitlab.serial.calibration_flow import flip_direction, rebase_pose, set_zero
 
 RATE = 300.0
 
@@ -552,20 +553,59 @@ def test_unreadable_calibration_files(model, tmp_path):
         load_calibration(tmp_path / "bad.json", model)
 
 
-def test_set_calibration_only_while_disarmed(model, make_emulator, make_backend):
+def test_set_calibration_while_disarmed_sends_the_new_limits(model, make_emulator, make_backend):
     emulator = make_emulator()
     backend = make_backend(emulator.device)
     narrower = backend.calibration.replace(upper=backend.calibration.upper - 0.1)
-    backend.arm()
-    with pytest.raises(BackendError, match="disarm"):
-        backend.set_calibration(narrower)
-    old_upper = emulator.limits[1]
-    backend.disarm()
-    assert wait_until(lambda: emulator.state == State.IDLE)
-    assert np.array_equal(emulator.limits[1], old_upper)
     backend.set_calibration(narrower)
     assert backend.calibration is narrower
     assert np.allclose(emulator.limits[1], narrower.servo_limits()[1].ravel(), atol=p.ANGLE_LSB)
+
+
+def test_set_calibration_while_armed_and_holding_never_changes_the_servo_targets(
+    model, make_emulator, make_backend
+):
+    """Protocol section 5.6: a new offset and a flipped direction while a pose is held; the
+    caller rebases its pose, and the same servo targets keep flowing, the firmware stays armed."""
+    emulator = make_emulator()
+    backend = make_backend(emulator.device)
+    old = backend.calibration
+    held = backend.reset(np.zeros((4, 3)), base_height=0.2).q
+    backend.arm()
+    drive(backend, 0.2, lambda t: held)
+    before = {raw for _, raw in backend.sent_targets}
+    assert before == {p.encode_angles(old.urdf_to_servo(held).ravel())}
+    new = set_zero(old, (0, 1), held, ref=held[0, 1] + 0.05)  # offset +0.05 rad
+    new = flip_direction(new, (1, 2), pivot=held[1, 2] - 0.02)  # the knee reads 0.04 less
+    rebased = rebase_pose(old, new, held)
+    assert not np.allclose(rebased, held)  # the URDF pose does change
+    sent_so_far = len(backend.sent_targets)
+    clamped = emulator.stats["targets_clamped"]
+    backend.set_calibration(new)
+    assert backend.calibration is new and emulator.state == State.ARMED
+    assert np.allclose(emulator.limits[0], new.servo_limits()[0].ravel(), atol=p.ANGLE_LSB)
+    drive(backend, 0.2, lambda t: rebased)
+    after = {raw for _, raw in list(backend.sent_targets)[sent_so_far:]}
+    assert after == before  # bit for bit the same servo targets
+    assert emulator.state == State.ARMED and emulator.stats["targets_clamped"] == clamped
+    assert np.allclose(backend.step(rebased).q, rebased, atol=0.01)  # read in the new terms
+
+
+def test_set_calibration_while_armed_refuses_a_pose_outside_the_new_limits(
+    model, make_emulator, make_backend
+):
+    emulator = make_emulator()
+    backend = make_backend(emulator.device)
+    old = backend.calibration
+    held = backend.reset(np.zeros((4, 3)), base_height=0.2).q
+    backend.arm()
+    drive(backend, 0.1, lambda t: held)
+    limits = emulator.limits
+    mirrored = flip_direction(old, (0, 0), pivot=held[0, 0] + 1.0)  # held -> held + 2 rad
+    with pytest.raises(BackendError, match="outside the limits"):
+        backend.set_calibration(mirrored)
+    assert backend.calibration is old and emulator.state == State.ARMED
+    assert all(np.array_equal(a, b) for a, b in zip(emulator.limits, limits, strict=True))
 
 
 # ---------------------------------------------------------------------------- end to end

@@ -247,12 +247,37 @@ static uint8_t configure(glfw_fw *fw, const glfw_configure *c)
     return GLFW_OK;
 }
 
+static int driving(const glfw_fw *fw)
+{
+    return fw->state == GLFW_STATE_ARMED || fw->state == GLFW_STATE_HOLD;
+}
+
+/* Limits changed while driving must clamp nothing (serial_protocol.md section 5.6): the
+ * current target and setpoint, so the whole slew between them, stay within the new limits,
+ * give or take half a count (the float rounding of the slew). */
+static int holds_within(const glfw_fw *fw, const glfw_set_limits *l)
+{
+    const float tol = 0.5f * GLFW_ANGLE_LSB;
+    for (int i = 0; i < N; i++) {
+        float lo = glfw_counts_to_angle(l->lower[i]) - tol;
+        float hi = glfw_counts_to_angle(l->upper[i]) + tol;
+        if (fw->target[i] < lo || fw->target[i] > hi || fw->setpoint[i] < lo ||
+            fw->setpoint[i] > hi) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
 static uint8_t set_limits(glfw_fw *fw, const glfw_set_limits *l)
 {
     for (int i = 0; i < N; i++) {
         if (l->lower[i] >= l->upper[i] || l->max_speed[i] == 0) {
             return GLFW_INVALID_VALUE;
         }
+    }
+    if (driving(fw) && !holds_within(fw, l)) {
+        return GLFW_BAD_STATE; /* the held pose would be clamped: a jump */
     }
     for (int i = 0; i < N; i++) {
         fw->lower[i] = l->lower[i];
@@ -308,11 +333,14 @@ static uint8_t command(glfw_fw *fw, const glfw_message *m, uint32_t now)
         return GLFW_OK;
     default: break;
     }
-    if (state == GLFW_STATE_ARMED || state == GLFW_STATE_HOLD) {
-        return GLFW_BAD_STATE; /* no reconfiguration while driving */
-    }
     switch (m->type) {
-    case GLFW_CONFIGURE: return configure(fw, &m->u.configure);
+    case GLFW_CONFIGURE:
+        if (driving(fw)) {
+            return GLFW_BAD_STATE; /* no reconfiguration while driving */
+        }
+        return configure(fw, &m->u.configure);
+    /* Calibration while holding a pose (section 5.6): limits that clamp nothing, any rest pose
+     * within the limits (used only when parking). */
     case GLFW_SET_LIMITS: return set_limits(fw, &m->u.limits);
     case GLFW_SET_REST: return set_rest(fw, &m->u.rest);
     default: return GLFW_UNKNOWN_TYPE;

@@ -185,6 +185,71 @@ static void test_configuration_is_checked_and_refused_while_armed(void)
     CHECK(simple(&fw, &board, GLFW_ARM, 25) == GLFW_OK); /* a retransmission is harmless */
 }
 
+/* Limits all [lower, upper] counts at 2 rad/s. */
+static glfw_message limits_msg(int16_t lower, int16_t upper)
+{
+    glfw_message l = make(GLFW_SET_LIMITS);
+    for (int i = 0; i < N; i++) {
+        l.u.limits.lower[i] = lower;
+        l.u.limits.upper[i] = upper;
+        l.u.limits.max_speed[i] = 2000;
+    }
+    return l;
+}
+
+static void test_calibration_while_holding_a_pose_clamps_nothing(void)
+{
+    session(&fw, &board, 1);
+    CHECK(simple(&fw, &board, GLFW_ARM, 5) == GLFW_OK);
+    send_targets(&board, 500, 6); /* 0.1 rad, reached within 200 ms */
+    run_ms(&fw, &board, 50);
+    send_targets(&board, 500, 7);
+    run_ms(&fw, &board, 50);
+    send_targets(&board, 500, 8);
+    run_ms(&fw, &board, 50);
+    send_targets(&board, 500, 9);
+    run_ms(&fw, &board, 50);
+    CHECK(fw.setpoint[0] > 0.0999f && fw.setpoint[0] < 0.1001f);
+
+    /* A lower limit above the held target would clamp it (a jump): refused, nothing changed. */
+    glfw_message l = limits_msg(600, 10000);
+    CHECK(command(&fw, &board, &l, 10) == GLFW_BAD_STATE);
+    CHECK(fw.lower[0] == -10000 && glfw_get_state(&fw) == GLFW_STATE_ARMED);
+    l = limits_msg(-9000, 499); /* one count below the target */
+    CHECK(command(&fw, &board, &l, 11) == GLFW_BAD_STATE);
+    CHECK(fw.upper[0] == 10000);
+    l = limits_msg(-9000, 10000);
+    l.u.limits.lower[3] = 9999;
+    l.u.limits.upper[3] = 9999; /* invalid values are still INVALID_VALUE */
+    CHECK(command(&fw, &board, &l, 12) == GLFW_INVALID_VALUE);
+
+    /* The upper limit exactly at the held target: accepted, still armed, nothing moves. */
+    l = limits_msg(-9000, 500);
+    CHECK(command(&fw, &board, &l, 13) == GLFW_OK);
+    CHECK(fw.upper[0] == 500 && fw.lower[11] == -9000 && glfw_get_state(&fw) == GLFW_STATE_ARMED);
+    send_targets(&board, 500, 14);
+    glfw_telemetry t = telemetry_after(&fw, &board, 30);
+    CHECK((t.faults & (GLFW_FAULT_TARGET_CLAMPED | GLFW_FAULT_SPEED_LIMITED)) == 0);
+    CHECK(t.q[0] == 500 && t.state == GLFW_STATE_ARMED);
+
+    /* SET_REST while armed: within the limits only. */
+    glfw_message r = make(GLFW_SET_REST);
+    r.u.rest.q[0] = 600; /* above the new upper limit */
+    CHECK(command(&fw, &board, &r, 15) == GLFW_INVALID_VALUE);
+    r.u.rest.q[0] = 100;
+    CHECK(command(&fw, &board, &r, 16) == GLFW_OK);
+    CHECK(fw.rest[0] > 0.0199f && fw.rest[0] < 0.0201f);
+
+    /* In HOLD (no targets for 100 ms) the same rule. */
+    run_ms(&fw, &board, 150);
+    CHECK(glfw_get_state(&fw) == GLFW_STATE_HOLD);
+    l = limits_msg(501, 10000);
+    CHECK(command(&fw, &board, &l, 17) == GLFW_BAD_STATE);
+    l = limits_msg(-10000, 10000);
+    CHECK(command(&fw, &board, &l, 18) == GLFW_OK);
+    CHECK(glfw_get_state(&fw) == GLFW_STATE_HOLD && fw.upper[0] == 10000);
+}
+
 static void test_arm_needs_limits_and_seeds_from_the_measured_pose(void)
 {
     fake_init(&board, 1);
@@ -396,6 +461,7 @@ void run_machine_tests(void)
     test_nothing_before_the_handshake_except_estop();
     test_handshake_starts_telemetry_at_the_configured_rate();
     test_configuration_is_checked_and_refused_while_armed();
+    test_calibration_while_holding_a_pose_clamps_nothing();
     test_arm_needs_limits_and_seeds_from_the_measured_pose();
     test_targets_are_clamped_slewed_and_sequenced();
     test_watchdog_holds_then_goes_limp_and_parks();

@@ -28,10 +28,12 @@ import numpy as np
 from serial.tools import list_ports as _list_ports
 
 from gaitlab.backends.base import Backend, BackendError, BackendStatus, RobotState
+from gaitlab.errors import GaitlabError
 from gaitlab.robot.model import RobotModel
 from gaitlab.serial import codes as c
 from gaitlab.serial import messages as m
 from gaitlab.serial.calibration import Calibration, default_calibration
+from gaitlab.serial.calibration_flow import rebase_pose
 from gaitlab.serial.codes import ErrorCode, ProtocolError, State, code_name
 from gaitlab.serial.link import BITS_PER_BYTE, SerialLink
 from gaitlab.serial.session import ACK_RETRY_INTERVAL
@@ -55,6 +57,10 @@ DEFAULT_LINK_TIMEOUT = 0.1
 
 CALIBRATION_RETRIES = 20
 """SET_LIMITS (80 bytes on the wire) is sent up to this many times by :meth:`set_calibration`."""
+
+ARMED_WAIT_SHARE = 0.5
+"""Armed, :meth:`SerialBackend.set_calibration` waits for its two ACKs at most this share of
+the firmware's hold plus limp time (no targets flow meanwhile)."""
 
 MAX_WIRE_SHARE = 0.6
 """The automatic telemetry rate keeps telemetry plus heartbeat replies within this share of the
@@ -352,32 +358,62 @@ class SerialBackend(Backend):
         self.link.connect(device)
 
     def set_calibration(self, calibration: Calibration) -> None:
-        """Use another calibration (e.g. after adjusting an offset); sends the new limits and
-        rest pose. Only while disarmed; on any error the old calibration stays in force.
+        """Use another calibration (after setting an offset, a direction or limits); sends the
+        new limits and rest pose. On any error the old calibration stays in force.
+
+        Disarmed, any valid calibration is taken. Armed (the calibration flow holds a pose),
+        the change must not move the robot, and that takes both sides (protocol section 5.6):
+
+        * this backend rebases its own commanded pose so that the servo command stays the same,
+          ``q_new = new.servo_to_urdf(old.urdf_to_servo(q_old))``, and refuses, sending
+          nothing, a change whose rebased pose lies outside the new limits (the firmware would
+          clamp it: a jump; the firmware refuses such limits too, with BAD_STATE);
+        * the caller guarantees the same rebase of the pose it holds, and calls this between
+          two :meth:`step` calls, from the thread that calls :meth:`step` (the runner's command
+          queue): from the next step on, its targets are in the new calibration's terms. A
+          caller that kept its old URDF targets would move the robot to their new meaning (at
+          the speed limit).
+
+        While armed no targets are sent during the call, so the wait for the ACKs is bounded by
+        :data:`ARMED_WAIT_SHARE` of the firmware's hold plus limp time: the firmware holds the
+        pose meanwhile and never goes limp.
 
         Raises:
-            BackendError: armed, link down, wrong joints, or the firmware refused the limits.
+            BackendError: link down, wrong joints, the held pose outside the new limits, or the
+                firmware refused the limits or the rest pose.
         """
         self._check_open()
         link = self.link
-        if link.armed:
-            raise BackendError("disarm before changing the calibration")
         if not link.link_ok:
             raise BackendError(f"cannot change the calibration: {link.message}")
         if calibration.joint_names != self.model.joint_names:
             raise BackendError(
                 f"the calibration is for other joints than robot {self.model.name}'s"
             )
+        old, armed = self.calibration, link.armed
+        q_cmd = self._q_cmd
         tries = CALIBRATION_RETRIES
+        if armed:
+            try:
+                q_cmd = rebase_pose(old, calibration, self._q_cmd)
+            except GaitlabError as exc:
+                raise BackendError(f"calibration not changed: {exc}") from None
+            hold = (self._configure.hold_timeout_ms + self._configure.limp_timeout_ms) * 1e-3
+            per_message = ARMED_WAIT_SHARE * hold / 2
+            tries = max(1, math.floor(per_message / ACK_RETRY_INTERVAL) - 1)
         for msg in calibration_messages(calibration):
             cmd = link.submit(msg, max_tries=tries)
             cmd.done.wait(ACK_RETRY_INTERVAL * (tries + 1))
             if cmd.code != ErrorCode.OK:
-                for old in calibration_messages(self.calibration):
-                    link.submit(old)
+                for previous in calibration_messages(old):
+                    link.submit(previous)
                 reason = cmd.error or ("no answer" if cmd.code is None else code_name(cmd.code))
+                if armed and cmd.code == ErrorCode.BAD_STATE:
+                    reason += ": the new limits would clamp the held pose"
                 raise BackendError(f"the firmware refused the calibration ({msg.NAME}: {reason})")
         self.calibration = calibration
+        self._q_cmd = q_cmd
+        self._measured = None  # telemetry converted with the old calibration
         link.setup = (self._configure, *calibration_messages(calibration))
 
     @property

@@ -30,7 +30,14 @@ from gaitlab.serial import codes as c
 from gaitlab.serial import messages as m
 from gaitlab.serial.codes import ErrorCode, Fault, State, TelemetryFlag
 from gaitlab.serial.framing import Frame, FrameDecoder
-from gaitlab.serial.units import ACCEL_LSB, GYRO_LSB, MAX_ANGLE, decode_angles, encode_angles
+from gaitlab.serial.units import (
+    ACCEL_LSB,
+    ANGLE_LSB,
+    GYRO_LSB,
+    MAX_ANGLE,
+    decode_angles,
+    encode_angles,
+)
 
 __all__ = ["FIRMWARE_VERSION", "Defect", "Firmware", "ImuReading", "LagServos", "Servos"]
 
@@ -45,6 +52,10 @@ MIN_SPEED_DT = 1.0 / 300.0
 
 MAX_SLEW_DT = 0.02
 """Longest time step [s] the setpoint slews over in one tick (a stalled loop slews nothing)."""
+
+HOLD_TOLERANCE = 0.5 * ANGLE_LSB
+"""SET_LIMITS while driving: the held setpoint may be this far [rad] beyond a new limit (float
+rounding of the slew, less than one wire count)."""
 
 PARK_TOLERANCE = 0.01
 """Parking is done when every servo is within this [rad] of the rest pose."""
@@ -413,24 +424,36 @@ class Firmware:
             if state in (State.ARMED, State.HOLD, State.LIMP):
                 self._disarm(now)
             return E.OK
-        if state in _DRIVING:
-            return E.BAD_STATE  # no reconfiguration while driving
         if isinstance(msg, m.Configure):
+            if state in _DRIVING:
+                return E.BAD_STATE  # no reconfiguration while driving
             return self._configure(msg)
         if isinstance(msg, m.SetLimits):
             lower, upper, speed = msg.lower_rad, msg.upper_rad, msg.max_speed_rad_s
             if not np.all(lower < upper) or not np.all(speed > 0):
                 return E.INVALID_VALUE
+            if state in _DRIVING and not self._holds_within(lower, upper):
+                return E.BAD_STATE  # section 5.6: new limits never clamp the held pose
             self.lower, self.upper, self.max_speed = lower, upper, speed
             self.limits_set = True
             return E.OK
-        if isinstance(msg, m.SetRest):
+        if isinstance(msg, m.SetRest):  # in every state (section 5.6): used only to park
             rest = decode_angles(msg.q)
             if self.limits_set and not np.all((rest >= self.lower) & (rest <= self.upper)):
                 return E.INVALID_VALUE
             self.rest = rest
             return E.OK
         return E.UNKNOWN_TYPE
+
+    def _holds_within(self, lower: np.ndarray, upper: np.ndarray) -> bool:
+        """The current target and setpoint (so the whole slew between them) lie within
+        [lower, upper], give or take half a count (float rounding of the slew): limits changed
+        while driving would clamp nothing (section 5.6)."""
+        tol = HOLD_TOLERANCE
+        return all(
+            bool(np.all((q >= lower - tol) & (q <= upper + tol)))
+            for q in (self._target, self.setpoint)
+        )
 
     def _configure(self, msg: m.Configure) -> ErrorCode:
         if not (
