@@ -61,7 +61,7 @@ DEFECTS = [
         id="crc",
         marks=pytest.mark.slow,
     ),
-    pytest.param([Defect.SEQ], 0.0, "sequence", {"sequence"}, id="seq", marks=pytest.mark.slow),
+    # Defect.SEQ: in test_check_device_command_prints_the_table_or_json_and_sets_the_exit_status
     pytest.param([Defect.STALL], 0.5, "stall", {"stall"}, id="stall"),
 ]
 
@@ -130,8 +130,8 @@ def test_check_device_command_prints_the_table_or_json_and_sets_the_exit_status(
     assert done.returncode == 1
     report = json.loads(done.stdout)
     assert not report["passed"] and report["device"] == broken.device
-    failed = [r["rule"] for r in report["results"] if not r["passed"]]
-    assert "sequence" in failed
+    failed = {r["rule"] for r in report["results"] if not r["passed"]}
+    assert "sequence" in failed and failed <= {"sequence"}  # the defect fails its rule only
 
 
 def test_check_device_refuses_bad_arguments():

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import enum
 import logging
 import math
 import queue
@@ -39,9 +38,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import assert_never
 
 import numpy as np
 
+from gaitlab.app.modes import TRANSITIONS, Command, RunMode, refusal
 from gaitlab.backends.base import Backend, RobotState
 from gaitlab.core.feedback import (
     Attitude,
@@ -55,7 +56,14 @@ from gaitlab.errors import GaitlabError, ParameterError
 from gaitlab.realtime import raise_thread_priority
 from gaitlab.robot.generator import GaitGenerator, GaitSample, PreparedParams
 
-__all__ = ["FALL_MAX_TILT", "FALL_MIN_HEIGHT_FRACTION", "RunMode", "Runner", "RunnerSnapshot"]
+__all__ = [
+    "FALL_MAX_TILT",
+    "FALL_MIN_HEIGHT_FRACTION",
+    "Command",
+    "RunMode",
+    "Runner",
+    "RunnerSnapshot",
+]
 
 log = logging.getLogger(__name__)
 
@@ -87,17 +95,6 @@ GIL_SWITCH_INTERVAL = 2e-4
 """Interpreter thread switch interval [s] while a real-time loop runs (Python's default: 5 ms)."""
 MIN_SPEED, MAX_SPEED = 0.05, 4.0
 """Allowed real-time speed factors (simulated seconds per wall second)."""
-
-
-class RunMode(str, enum.Enum):
-    """What the control loop is doing."""
-
-    STANDING_UP = "standing_up"
-    RUNNING = "running"
-    PAUSED = "paused"
-    FALLEN = "fallen"
-    DISARMED = "disarmed"
-    """Hardware not armed (or e-stopped): nothing moves; targets track the measured pose."""
 
 
 @dataclass(frozen=True)
@@ -174,11 +171,12 @@ class Runner:
         self.on_tick = on_tick
         self._pending: PreparedParams | None = None
         self._pending_lock = threading.Lock()
-        self._commands: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
+        self._commands: queue.SimpleQueue[tuple[Command, object]] = queue.SimpleQueue()
         self._jog_target = np.zeros((4, 3))
         self._jog_applied = np.zeros((4, 3))
         self._held = np.zeros((4, 3))
         self._resume_pending = False
+        self._held_mid_stride = False
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._latest: RunnerSnapshot | None = None
@@ -204,8 +202,11 @@ class Runner:
         pending = self._pending
         return (pending or self.generator.prepared).params[0]
 
-    def set_params(self, params: GaitParams) -> None:
+    def set_params(self, params: GaitParams, *, sent_at: float | None = None) -> None:
         """Validate and queue a new parameter snapshot; used from the next tick on.
+
+        ``sent_at`` (``time.perf_counter()``, a clock shared by the processes of this machine)
+        is when the UI sent them: :attr:`last_param_latency` then covers the process boundary.
 
         Raises:
             ParameterError, RobotModelError: the running gait is untouched. Also feedback gains
@@ -215,54 +216,69 @@ class Runner:
         self._check_feedback(prepared.params[0])
         with self._pending_lock:
             self._pending = prepared
-            self._pending_since = time.perf_counter()
+            self._pending_since = time.perf_counter() if sent_at is None else sent_at
+
+    def submit(self, command: Command, arg: object = None) -> None:
+        """Queue ``command`` for the control thread (executed before the next tick). A command
+        the current mode does not allow (:func:`gaitlab.app.modes.refusal`) changes nothing;
+        its reason is shown in :attr:`RunnerSnapshot.error`.
+
+        Raises:
+            GaitlabError: an argument that can never be valid (checked here, in the caller's
+                thread): jog offsets of the wrong shape, non-finite or too large.
+        """
+        if not isinstance(command, Command):
+            raise GaitlabError(f"unknown command {command!r}")
+        if command is Command.SET_JOG:
+            arg = _checked_jog(arg)
+        self._commands.put((command, arg))
 
     def pause(self) -> None:
         """Stop walking: the stride shrinks to a standing pose, then the gait freezes."""
-        self._commands.put(("pause", None))
+        self.submit(Command.PAUSE)
 
     def resume(self) -> None:
         """Continue the gait after a pause."""
-        self._commands.put(("resume", None))
+        self.submit(Command.RESUME)
 
     def reset(self) -> None:
         """Back to the start pose (stand-up again), keeping the current parameters."""
-        self._commands.put(("reset", None))
+        self.submit(Command.RESET)
+
+    def hold(self) -> None:
+        """Freeze the joint targets at once, mid-stride if need be (the UI was lost)."""
+        self.submit(Command.HOLD)
 
     def arm(self) -> None:
         """Arm the hardware; the stand-up then starts from the measured pose."""
-        self._commands.put(("arm", None))
+        self.submit(Command.ARM)
 
     def disarm(self) -> None:
-        """Disarm the hardware (simulators ignore it)."""
-        self._commands.put(("disarm", None))
+        """Disarm the hardware (a simulator has nothing to disarm)."""
+        self.submit(Command.DISARM)
 
     def estop(self) -> None:
         """Emergency stop: executed at the start of the next tick, before anything else."""
-        self._commands.put(("estop", None))
+        self.submit(Command.ESTOP)
 
     def clear_estop(self) -> None:
         """Clear a latched e-stop; the robot stays disarmed."""
-        self._commands.put(("clear_estop", None))
+        self.submit(Command.CLEAR_ESTOP)
 
     def reconnect(self, device: str | None = None) -> None:
         """Reopen the hardware link (the robot stays disarmed until armed again). The control
         loop keeps ticking while the backend connects; ``latest.state`` and the backend's
         status show the link as it is."""
-        self._commands.put(("reconnect", device))
+        self.submit(Command.RECONNECT, device)
 
     def set_jog(self, offsets: np.ndarray | None) -> None:
-        """Calibration: joint offsets (4, 3) [rad] added to the held pose while paused.
+        """Calibration: joint offsets (4, 3) [rad] added to the held pose while paused (moved
+        at :data:`JOG_SPEED`). Refused (with the reason shown) unless paused.
 
         Raises:
             GaitlabError: non-finite offsets or any larger than :data:`MAX_JOG` rad.
         """
-        jog = np.zeros((4, 3)) if offsets is None else np.asarray(offsets, dtype=float)
-        if jog.shape != (4, 3) or not np.all(np.isfinite(jog)):
-            raise GaitlabError("jog: expected finite offsets of shape (4, 3)")
-        if np.abs(jog).max() > MAX_JOG:
-            raise GaitlabError(f"jog: offsets are limited to {MAX_JOG} rad")
-        self._jog_target = jog.copy()
+        self.submit(Command.SET_JOG, offsets)
 
     @property
     def latest(self) -> RunnerSnapshot | None:
@@ -332,9 +348,17 @@ class Runner:
         self._stand_from = q0
         self._tick = 0
         self._stand_ticks = max(0, round(self.stand_up_time / self.backend.dt))
-        self._mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
+        mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
         if self.backend.needs_arming and not self.backend.status.armed:
-            self._mode = RunMode.DISARMED
+            mode = RunMode.DISARMED
+        if hasattr(self, "_mode"):
+            self._set_mode(mode)
+        else:  # the first reset, in __init__
+            self._mode = mode
+        self._held_mid_stride = False
+        self._jog_target = np.zeros((4, 3))
+        self._jog_applied = np.zeros((4, 3))
+        self._resume_pending = False
         self._stand_tick0 = 0
         self._q_sent = q0
         self._overruns = 0
@@ -367,43 +391,97 @@ class Runner:
     def _handle_commands(self) -> None:
         while True:
             try:
-                cmd, arg = self._commands.get_nowait()
+                command, arg = self._commands.get_nowait()
             except queue.Empty:
                 return
+            why = refusal(command, self._mode, hardware=self.backend.needs_arming)
+            if why is None and command is Command.RESUME and self._held_mid_stride:
+                why = "resume: the robot was held mid-stride (the UI was lost): press Reset"
+            if why is not None:
+                self._command_error = why
+                log.warning("refused: %s", why)
+                continue
             try:
-                self._execute(cmd, arg)
+                self._execute(command, arg)
                 self._command_error = None
             except GaitlabError as exc:
-                # A refused command (arm with the link down, ...) is reported, not raised: the
-                # loop goes on, and the robot stays in the safe state the backend chose.
-                self._command_error = f"{cmd}: {exc}"
+                # A command the backend refused (arm with the link down, ...) is reported, not
+                # raised: the loop goes on, and the robot stays in the safe state it chose.
+                self._command_error = f"{command.value}: {exc}"
                 log.warning("%s", self._command_error)
 
-    def _execute(self, cmd: str, arg: object) -> None:
-        """Run one queued command (in the control thread)."""
-        if cmd == "reset":
+    def _set_mode(self, mode: RunMode) -> None:
+        """Change mode along :data:`gaitlab.app.modes.TRANSITIONS` (anything else is a bug)."""
+        if mode is not self._mode and mode not in TRANSITIONS[self._mode]:
+            raise GaitlabError(f"internal: mode {self._mode.value} -> {mode.value} not allowed")
+        self._mode = mode
+
+    def _execute(self, command: Command, arg: object) -> None:
+        """Run one accepted command (in the control thread); exhaustive over :class:`Command`."""
+        if command is Command.RESET:
             self._reset_now()
-        elif cmd == "pause":
+        elif command is Command.PAUSE:
             self._ramp_target = 0.0
-        elif cmd == "resume":
+            if self._mode is RunMode.RUNNING:
+                self._set_mode(RunMode.PAUSING)
+        elif command is Command.RESUME:
             self._ramp_target = 1.0
-            if self._mode == RunMode.PAUSED:
+            if self._mode is RunMode.PAUSING:
+                self._set_mode(RunMode.RUNNING)
+            elif self._mode is RunMode.PAUSED:
                 # Any calibration jog returns to zero first, then the gait continues.
                 self._jog_target = np.zeros((4, 3))
                 self._resume_pending = True
-        elif cmd in ("estop", "disarm"):
-            getattr(self.backend, cmd)()
+        elif command is Command.HOLD:
+            if self._mode in (RunMode.STANDING_UP, RunMode.RUNNING, RunMode.PAUSING):
+                self._held = self._q_sent
+                self._held_mid_stride = self._ramp > 0.0 or self._mode is RunMode.STANDING_UP
+                self._ramp = self._ramp_target = 0.0
+                self._set_mode(RunMode.PAUSED)
+        elif command in (Command.ESTOP, Command.DISARM):
+            if command is Command.ESTOP:
+                self.backend.estop()
+            else:
+                self.backend.disarm()
             if self.backend.needs_arming:
-                self._mode = RunMode.DISARMED
-        elif cmd == "clear_estop":
+                self._set_mode(RunMode.DISARMED)
+        elif command is Command.CLEAR_ESTOP:
             self.backend.clear_estop()
-        elif cmd == "arm":
+        elif command is Command.ARM:
             self._arm()
-        elif cmd == "reconnect":
+        elif command is Command.RECONNECT:
             # Returns at once: the backend connects in its own thread, and until its status
             # says the link is up, arming is refused and nothing is sent.
             self.backend.reconnect(None if arg is None else str(arg))
-            self._mode = RunMode.DISARMED if self.backend.needs_arming else self._mode
+        elif command is Command.SET_JOG:
+            assert isinstance(arg, np.ndarray)
+            self._jog_target = arg
+        elif command is Command.SET_CALIBRATION:
+            self._set_calibration(arg)
+        else:
+            assert_never(command)
+
+    def _set_calibration(self, calibration: object) -> None:
+        """Use another servo calibration. While paused the held pose is rebased so that every
+        servo command stays the same (nothing moves); refused where the rebased pose leaves
+        the new limits (the firmware would clamp it: a jump)."""
+        from gaitlab.serial.backend import SerialBackend
+        from gaitlab.serial.calibration import Calibration
+        from gaitlab.serial.calibration_flow import rebase_pose
+
+        backend = self.backend
+        if not isinstance(backend, SerialBackend):
+            raise GaitlabError(f"the {backend.name} backend has no servo calibration")
+        if not isinstance(calibration, Calibration):
+            raise GaitlabError("set_calibration: expected a Calibration")
+        old = backend.calibration
+        held = self._held + self._jog_applied
+        rebased = rebase_pose(old, calibration, held)
+        backend.set_calibration(calibration)  # raises (and keeps the old one) if refused
+        if self._mode is RunMode.PAUSED:
+            self._held, self._q_sent = rebased, rebased
+            self._jog_target = np.zeros((4, 3))
+            self._jog_applied = np.zeros((4, 3))
 
     def _arm(self) -> None:
         """Arm, then stand up from the measured pose (no jump), stride from zero."""
@@ -419,29 +497,30 @@ class Runner:
         self.generator.set_amplitude(0.0)
         self.generator.reset()
         self._restart_feedback()
-        self._mode = RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING
+        self._held_mid_stride = False
+        self._set_mode(RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING)
 
     def step(self) -> RunnerSnapshot:
         """Run one control tick now (fast mode, or called by the real-time thread)."""
+        needs_arm = self.backend.needs_arming and self._mode != RunMode.DISARMED
+        if needs_arm and not self.backend.status.armed:  # e-stop, link loss, watchdog
+            self._set_mode(RunMode.DISARMED)  # first: the commands below see the mode as it is
         self._handle_commands()
         self._apply_pending()
         sample = None
-        needs_arm = self.backend.needs_arming and self._mode != RunMode.DISARMED
-        if needs_arm and not self.backend.status.armed:  # e-stop, link loss, watchdog
-            self._mode = RunMode.DISARMED
         if self._mode == RunMode.DISARMED:
             latest = self._latest
             q = latest.state.q if latest is not None else self._q_sent
         elif self._mode == RunMode.STANDING_UP:
             q = self._stand_up_target()
-        elif self._mode == RunMode.RUNNING:
+        elif self._mode in (RunMode.RUNNING, RunMode.PAUSING):
             self._advance_ramp()
             if self._feedback_on:
                 self._update_feedback()
             sample = self.generator.step()
             q = self._safe_target(sample)
             if self._ramp == 0.0 and self._ramp_target == 0.0:
-                self._mode = RunMode.PAUSED
+                self._set_mode(RunMode.PAUSED)
                 self._held = q
         else:
             q = self._q_sent
@@ -460,10 +539,12 @@ class Runner:
             self._mode == RunMode.STANDING_UP
             and self._tick - self._stand_tick0 >= self._stand_ticks
         ):
-            self._mode = RunMode.RUNNING
+            # A pause during the stand-up takes effect now: the stride stays at zero.
+            self._set_mode(RunMode.RUNNING if self._ramp_target > 0.0 else RunMode.PAUSING)
         fall = self._detect_fall(state)
-        if fall and self._fall is None:
-            self._fall, self._mode = fall, RunMode.FALLEN
+        if fall and self._fall is None and self._mode is not RunMode.DISARMED:
+            self._fall = fall
+            self._set_mode(RunMode.FALLEN)
             log.warning("robot fell: %s", fall)
         return self._publish(sample, state, error=None)
 
@@ -547,7 +628,7 @@ class Runner:
         self._jog_applied = self._jog_applied + step
         if self._resume_pending and not np.any(self._jog_applied):
             self._resume_pending = False
-            self._mode = RunMode.RUNNING
+            self._set_mode(RunMode.RUNNING)
         return self._held + self._jog_applied
 
     def _advance_ramp(self) -> None:
@@ -692,6 +773,15 @@ class Runner:
             if delay > 0:
                 self._stop.wait(delay)
             next_deadline += dt
+
+
+def _checked_jog(offsets: object) -> np.ndarray:
+    jog = np.zeros((4, 3)) if offsets is None else np.asarray(offsets, dtype=float)
+    if jog.shape != (4, 3) or not np.all(np.isfinite(jog)):
+        raise GaitlabError("jog: expected finite offsets of shape (4, 3)")
+    if np.abs(jog).max() > MAX_JOG:
+        raise GaitlabError(f"jog: offsets are limited to {MAX_JOG} rad")
+    return jog.copy()
 
 
 def _mean_amplitude(amplitude: float | np.ndarray) -> float:

@@ -33,6 +33,7 @@ class Action(str, enum.Enum):
     ARM = "Arm"
     RECONNECT = "Reconnect"
     CLEAR_ESTOP = "Clear e-stop"
+    RESTART = "Restart control"
 
 
 ACTION_COLORS: dict[Action, str] = {
@@ -42,6 +43,7 @@ ACTION_COLORS: dict[Action, str] = {
     Action.ARM: "green",
     Action.RECONNECT: "orange",
     Action.CLEAR_ESTOP: "red",
+    Action.RESTART: "red",
 }
 """Button colour per action (viser colour names)."""
 
@@ -60,11 +62,16 @@ class StatusView:
     @property
     def alarm(self) -> bool:
         """True when the state needs the user (fall, e-stop, link, disarmed)."""
-        return self.state in ("fallen", "e-stop", "link lost", "disarmed", "error")
+        return self.state in ("fallen", "e-stop", "link lost", "disarmed", "error", "control lost")
 
 
 def describe_status(
-    snap: RunnerSnapshot, status: BackendStatus, *, needs_arming: bool, odometry: str = ""
+    snap: RunnerSnapshot,
+    status: BackendStatus,
+    *,
+    needs_arming: bool,
+    odometry: str = "",
+    lost: str | None = None,
 ) -> StatusView:
     """The status line for ``snap``.
 
@@ -73,8 +80,12 @@ def describe_status(
         status: the backend's safety and link state.
         needs_arming: hardware (arming, e-stop and link apply).
         odometry: a note on how the body's motion is obtained (kinematic backend), or "".
+        lost: why the control process is gone (then ``snap`` is its last state), or None.
     """
-    if needs_arming and status.estopped:
+    if lost is not None:
+        state, action = "control lost", Action.RESTART
+        why = f"{lost}; the robot is not driven from this page (a restart starts it disarmed)"
+    elif needs_arming and status.estopped:
         state, action, why = "e-stop", Action.CLEAR_ESTOP, "emergency stop latched"
     elif needs_arming and not status.link_ok:
         state, action, why = "link lost", Action.RECONNECT, status.message
@@ -84,13 +95,15 @@ def describe_status(
         state, action, why = "disarmed", Action.ARM, status.message or "press Arm to start"
     elif snap.mode == RunMode.PAUSED:
         state, action, why = "paused", Action.RUN, "press Run to walk"
+    elif snap.mode == RunMode.PAUSING:
+        state, action, why = "stopping", Action.RUN, "the stride shrinks to a standing pose"
     elif snap.mode == RunMode.STANDING_UP:
         state, action, why = "standing up", Action.PAUSE, ""
     else:
         stopping = snap.amplitude < 1.0
         state = "walking" if not stopping else "changing stride"
         action, why = Action.PAUSE, ""
-    icon = "⚠" if state in ("fallen", "e-stop", "link lost", "disarmed") else "●"
+    icon = "⚠" if state in ("fallen", "e-stop", "link lost", "disarmed", "control lost") else "●"
     gait = GAIT_LABELS.get(snap.params.gait, snap.params.gait).split(" (")[0]
     parts = [
         f"{icon} **{state}**" + (f": {why}" if why else ""),
@@ -103,7 +116,7 @@ def describe_status(
         parts.append(f"⚠ unreachable foot targets in {snap.ik_failures} ticks (Gait tab)")
     if snap.error:
         parts.append(f"⚠ {snap.error}")
-        if state not in ("fallen", "e-stop", "link lost", "disarmed"):
+        if state not in ("fallen", "e-stop", "link lost", "disarmed", "control lost"):
             state = "error"
     if odometry:
         parts.append(odometry)
