@@ -426,6 +426,34 @@ def test_foot_velocity_is_that_of_the_foot_point(a1: RobotModel):
     assert max(np.abs(s.foot_velocity).max() for s in states) > 0.3  # swing feet move
 
 
+def test_the_lazily_converted_foot_velocity_equals_the_eager_reading(a1: RobotModel):
+    """A state converts its foot velocities when first read: the value is that of its own
+    tick (read at once, read after later ticks, read in another thread) and survives
+    dataclasses.replace."""
+    import threading
+
+    with PyBulletBackend(a1) as backend:
+        backend.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+        generator = GaitGenerator(a1, GaitParams())
+        states, eager = [], []
+        for _ in range(ticks(0.4)):
+            states.append(backend.step(generator.step().q[0]))
+            eager.append(backend._foot_velocities())  # read now, from PyBullet
+        read_at_once = states[-1].foot_velocity
+        np.testing.assert_array_equal(read_at_once, eager[-1])
+        assert states[-1].foot_velocity is read_at_once  # converted once, then kept
+        in_thread: list[np.ndarray] = []
+        worker = threading.Thread(target=lambda: in_thread.append(states[5].foot_velocity))
+        worker.start()
+        worker.join()
+        np.testing.assert_array_equal(in_thread[0], eager[5])
+        for state, expected in zip(states[::7], eager[::7], strict=True):
+            np.testing.assert_array_equal(state.foot_velocity, expected)
+        copy = dataclasses.replace(states[3], body_contact=True)
+        np.testing.assert_array_equal(copy.foot_velocity, eager[3])
+        assert np.abs(np.array(eager)).max() > 0.1  # the feet moved: not a trivial zero
+
+
 def test_feet_slip_on_ice_not_on_ground(a1: RobotModel):
     """foot_slip is the contact feet's speed: small on normal ground, large on a slick one."""
     from gaitlab.app.quality import QualityRecorder

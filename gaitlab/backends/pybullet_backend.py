@@ -682,40 +682,76 @@ class PyBulletBackend(Backend):
                 else:
                     body_contact = True
 
-        return RobotState(
+        # One conversion for the four base vectors (views of one (13,) array), not four.
+        base = np.array((*position, w, x, y, z, *velocity, wx, wy, wz))
+        return _PyBulletState(
             t=self._physics_steps * self.physics_timestep,
             q=q,
-            base_position=np.array(position),
-            base_orientation=np.array((w, x, y, z)),
-            base_linear_velocity=np.array(velocity),
-            base_angular_velocity=np.array((wx, wy, wz)),
+            base_position=base[0:3],
+            base_orientation=base[3:7],
+            base_linear_velocity=base[7:10],
+            base_angular_velocity=base[10:13],
             foot_contact=foot_contact,
             body_contact=body_contact,
             joint_velocity=qd,
             joint_torque=tau,
-            foot_velocity=self._foot_velocities(),
-        )
+        ).defer_foot_velocity(self._get_shank_states(), self._foot_offset, self._foot_drop)
 
     def _foot_velocities(self) -> np.ndarray:
-        """(4, 3) world velocity of each foot's lowest point [m/s] (the contact point).
+        """(4, 3) world velocity of each foot's lowest point [m/s], read now (see
+        :func:`_foot_velocities_from`)."""
+        return _foot_velocities_from(self._get_shank_states(), self._foot_offset, self._foot_drop)
 
-        The shank is a rigid body: v = v_com + omega x (p - p_com), with p the foot centre
-        (shank frame + foot_offset) lowered by the foot radius along world z. A rolling foot
-        then shows no slip even though its centre moves.
-        """
-        # One (4, 16) array per tick (LINK_* columns of gaitlab.core.kernels), then one kernel
-        # call: the numpy version (two np.cross, two np.stack, five conversions) cost more
-        # than the PyBullet calls themselves.
-        links = np.array(
-            [
-                s[_LINK_COM_POSITION]
-                + s[_LINK_FRAME_POSITION]
-                + s[_LINK_FRAME_ORIENTATION]
-                + s[_LINK_LINEAR_VELOCITY]
-                + s[_LINK_ANGULAR_VELOCITY]
-                for s in self._get_shank_states()
-            ]
-        )
-        velocity = np.empty((NUM_LEGS, 3))
-        point_velocities(links, self._foot_offset, self._foot_drop, velocity)
-        return velocity
+
+def _foot_velocities_from(
+    shank_states: tuple[tuple[Any, ...], ...], offset: np.ndarray, drop: np.ndarray
+) -> np.ndarray:
+    """(4, 3) world velocity of each foot's lowest point [m/s] (the contact point), from the
+    shank links' ``getLinkStates`` readings.
+
+    The shank is a rigid body: v = v_com + omega x (p - p_com), with p the foot centre
+    (shank frame + ``offset``) lowered by the foot radius (``drop``) along world z. A rolling
+    foot then shows no slip even though its centre moves.
+    """
+    # One (4, 16) array (LINK_* columns of gaitlab.core.kernels), then one kernel call: the
+    # numpy version (two np.cross, two np.stack, five conversions) cost more than the PyBullet
+    # calls themselves.
+    links = np.array(
+        [
+            s[_LINK_COM_POSITION]
+            + s[_LINK_FRAME_POSITION]
+            + s[_LINK_FRAME_ORIENTATION]
+            + s[_LINK_LINEAR_VELOCITY]
+            + s[_LINK_ANGULAR_VELOCITY]
+            for s in shank_states
+        ]
+    )
+    velocity = np.empty((NUM_LEGS, 3))
+    point_velocities(links, offset, drop, velocity)
+    return velocity
+
+
+class _PyBulletState(RobotState):
+    """A :class:`RobotState` whose ``foot_velocity`` is converted from the PyBullet readings of
+    its own tick when first read (most ticks nobody reads it: only the gait-quality metrics do).
+
+    Only the conversion is deferred, never the query: the raw readings are taken in the tick
+    (immutable tuples), so a reader in any thread, at any later time, gets the value of that
+    tick, equal to the eager one (tests/test_pybullet_backend.py). ``dataclasses.replace``
+    gives an ordinary state with the value filled in.
+    """
+
+    def defer_foot_velocity(
+        self, shank_states: tuple[tuple[Any, ...], ...], offset: np.ndarray, drop: np.ndarray
+    ) -> _PyBulletState:
+        """Drop the placeholder ``foot_velocity`` so that the lazy property below answers."""
+        # object.* bypasses the frozen dataclass's guards: this runs once, before the state
+        # is handed out.
+        object.__setattr__(self, "_shank_states", (shank_states, offset, drop))
+        object.__delattr__(self, "foot_velocity")
+        return self
+
+    @functools.cached_property
+    def foot_velocity(self) -> np.ndarray | None:  # type: ignore[override]
+        """(4, 3) velocity of each foot's lowest point in the world frame [m/s]."""
+        return _foot_velocities_from(*self.__dict__["_shank_states"])
