@@ -175,7 +175,7 @@ def test_typed_junk_changes_nothing_says_why_and_a_number_is_applied_exactly(app
         wait_for(lambda b=box, t=typed: b.value == t, what="the typed text at the server")
         field.press("Enter")
         wait_for(lambda w=why: w in app.last_error, what=f"refusal of {typed!r}")
-        assert app.params == before and app.runner.params == before
+        assert app.params == before and app.control.params == before
         wait_for(lambda f=field, v=shown: f.input_value() == v, what="the value in force shown")
     page.get_by_text("Refused, nothing changed").first.wait_for()
     field = box_input(page, app.panel.boxes["stride_length"])
@@ -183,7 +183,7 @@ def test_typed_junk_changes_nothing_says_why_and_a_number_is_applied_exactly(app
     wait_for(lambda: app.panel.boxes["stride_length"].value == "0.0925", what="typed text")
     field.press("Enter")
     wait_for(lambda: app.params.stride_length == 0.0925, what="stride_length 0.0925")
-    wait_for(lambda: app.runner.latest.params.stride_length == 0.0925, what="runner")
+    wait_for(lambda: app.control.latest.params.stride_length == 0.0925, what="runner")
     drawn = np.asarray(app.scene._trajectory.points)
     assert np.ptp(drawn[..., 0]) > 0.0925 + 0.3  # the segments sent to the page span the stride
 
@@ -193,7 +193,7 @@ def test_gait_dropdown_switches_the_gait(app, page):
     page.locator(f'[id="{uid(app.panel.handles["gait"])}"]').click()
     page.get_by_role("option", name="walk", exact=True).click()
     wait_for(lambda: app.params.gait == "walk", what="gait walk")
-    wait_for(lambda: app.runner.latest.params.gait == "walk", what="runner gait walk")
+    wait_for(lambda: app.control.latest.params.gait == "walk", what="runner gait walk")
 
 
 def test_download_upload_round_trip_and_a_rejected_upload(app, page, tmp_path):
@@ -234,8 +234,8 @@ def test_a_fall_shows_in_the_status_line_with_the_reset_button(app, page):
     open_tab(page, "Presets")  # the user is looking elsewhere
     # The page notes (wall clock, this machine) when the status line first says "fallen".
     page.evaluate(WATCH_FOR_FALL)
-    app.runner.backend.tipped = True
-    wait_for(lambda: app.runner.latest.mode == RunMode.FALLEN, timeout=5.0, what="the fall")
+    app.control.runner.backend.tipped = True
+    wait_for(lambda: app.control.latest.mode == RunMode.FALLEN, timeout=5.0, what="the fall")
     fell = time.time()
     page.get_by_text("fallen").first.wait_for()
     shown = page.evaluate("window.__gaitlabFallenAt") / 1000.0 - fell
@@ -246,9 +246,9 @@ def test_a_fall_shows_in_the_status_line_with_the_reset_button(app, page):
     assert shown < 10.0
     button = page.locator(f'button[id="{uid(app._action_btn)}"]')
     wait_for(lambda: button.inner_text() == "Reset", what="the Reset button")
-    app.runner.backend.tipped = False
+    app.control.runner.backend.tipped = False
     button.click()
-    wait_for(lambda: app.runner.latest.mode != RunMode.FALLEN, what="reset after the fall")
+    wait_for(lambda: app.control.latest.mode != RunMode.FALLEN, what="reset after the fall")
     wait_for(lambda: button.inner_text() == "Pause", what="the button back to Pause")
 
 

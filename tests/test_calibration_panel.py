@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import viser
 import viser_client
 from viser import _messages as viser_messages
 
 from gaitlab.app.runner import MAX_JOG
+from gaitlab.app.web import viser_guard
+from gaitlab.app.web.access import AccessPolicy
 from gaitlab.app.web.calibration_panel import MAX_JOG_STEP, CalibrationPanel
 from gaitlab.backends.base import BackendStatus
 from gaitlab.errors import GaitlabError
@@ -106,7 +107,15 @@ class Page:
 
 @pytest.fixture
 def setup(tmp_path):
-    server = viser.ViserServer(port=0, verbose=False)
+    # The app's guarded server (once the guard is installed by any test, an unguarded viser
+    # server on another port is refused: 503).
+    server = viser_guard.start_server(
+        "127.0.0.1",
+        0,
+        make_policy=lambda bound: AccessPolicy.for_server("127.0.0.1", bound),
+        max_upload_bytes=1024,
+        notify=lambda *_: None,
+    )
     control = FakeControl(tmp_path / "calibration" / "a1.json")
     with server.gui.add_folder("Calibration"):
         panel = CalibrationPanel(server.gui, control)
@@ -114,6 +123,7 @@ def setup(tmp_path):
     yield control, panel, page
     page.ws.close()
     server.stop()
+    viser_guard.unregister_policy(server.get_port())
 
 
 def pick(panel, joint):

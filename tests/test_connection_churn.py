@@ -87,7 +87,7 @@ def test_connection_churn_grows_nothing_and_logs_no_error(app, caplog):
 
 
 def test_no_rendering_while_nobody_watches(app):
-    assert wait_for(lambda: app.runner.latest is not None)
+    assert wait_for(lambda: app.control.latest is not None)
     time.sleep(0.5)  # an idle period that would hold 15 frames at 30 Hz
     frames = app.frames
     time.sleep(0.5)

@@ -82,7 +82,7 @@ def test_a_stalled_browser_catches_up_with_the_camera_and_the_panels(app):
         seen = SeenState()
         seen.read(ws, 3.0)  # the scene and some live frames
         assert seen.look_at is not None, "the camera never followed the robot"
-        start = app.runner.latest.state.base_position.copy()
+        start = app.control.latest.state.base_position.copy()
 
         # The browser stalls; meanwhile the robot walks and the panels change.
         time.sleep(STALL_SECONDS)
@@ -97,7 +97,7 @@ def test_a_stalled_browser_catches_up_with_the_camera_and_the_panels(app):
         print(f"messages held for the stalled browser: {backlog}")
 
         seen.read(ws, 4.0)  # it reads again
-        robot = app.runner.latest.state.base_position
+        robot = app.control.latest.state.base_position
         walked = np.linalg.norm(robot[:2] - start[:2])
         assert walked > 0.5, "the kinematic robot should have walked during the stall"
         # The camera looks at where the robot is now (it moves about 0.24 m/s; a few frames
@@ -112,4 +112,4 @@ def test_a_stalled_browser_catches_up_with_the_camera_and_the_panels(app):
         assert seen_line[0] == server_line[0] == "● **walking**"
         assert seen_line[2] == server_line[2]  # gait and cycle frequency
         seen_t = float(seen_line[1].split()[1])
-        assert abs(seen_t - app.runner.latest.t) < 0.5  # the newest time, not the stall's
+        assert abs(seen_t - app.control.latest.t) < 0.5  # the newest time, not the stall's

@@ -46,7 +46,7 @@ def app(shared_app):
         app.lock.release(holder)
     app.lock.take(0)
     app.load_preset(0, app.presets.load("trot"))
-    app.runner.resume()
+    app.control.resume()
     app.lock.release(0)
     app._refusal_md.content = ""
     app.last_error = ""
@@ -113,10 +113,10 @@ def test_each_widget_changes_the_runners_parameters(app, name, widget_value, exp
     edit(app, name, widget_value)
     if isinstance(expected, str):  # a choice: equal, not approximately
         assert getattr(app.params, name) == expected
-        assert wait_for(lambda: getattr(app.runner.latest.params, name) == expected)
+        assert wait_for(lambda: getattr(app.control.latest.params, name) == expected)
         return
     assert getattr(app.params, name) == pytest.approx(expected, abs=0, rel=1e-15)
-    assert wait_for(lambda: getattr(app.runner.latest.params, name) == pytest.approx(expected))
+    assert wait_for(lambda: getattr(app.control.latest.params, name) == pytest.approx(expected))
 
 
 @pytest.mark.parametrize(
@@ -141,7 +141,7 @@ def test_a_typed_value_that_is_not_exactly_one_valid_number_changes_nothing(app,
     box.value = typed  # what the browser's keystrokes leave in the box
     edit(app, name, Typed(typed))
     assert app.params == before
-    assert app.runner.params == before
+    assert app.control.params == before
     assert why in app.last_error and why in app._refusal_md.content
     assert box.value == shown  # the box shows the value in force again
 
@@ -163,7 +163,7 @@ def test_custom_gait_with_phase_offsets_from_the_page(app):
     edit(app, "phase_offsets", Typed("0, 90 180 270"))
     expected = tuple(SPEC_BY_NAME["phase_offsets"].from_display((0.0, 90.0, 180.0, 270.0)))
     assert app.params.phase_offsets == expected
-    assert wait_for(lambda: app.runner.latest.params.phase_offsets == expected)
+    assert wait_for(lambda: app.control.latest.params.phase_offsets == expected)
     edit(app, "gait", "trot")
     assert app.params.gait == "trot" and app.params.phase_offsets is None
 
@@ -271,10 +271,10 @@ def test_read_only_browsers_cannot_change_anything_and_the_control_button_says_s
 
 def test_holder_disconnect_frees_control_and_stops_the_robot(app):
     edit(app, "stride_length", 0.07, client_id=1)
-    assert wait_for(lambda: app.runner.latest.amplitude == 1.0)
+    assert wait_for(lambda: app.control.latest.amplitude == 1.0)
     app._on_disconnect(SimpleNamespace(client_id=1))
     assert app.lock.holder is None
-    assert wait_for(lambda: app.runner.latest.mode.value == "paused")
+    assert wait_for(lambda: app.control.latest.mode.value == "paused")
 
 
 def test_stop_wins_and_teleop_drives_the_same_parameters(app):
@@ -283,14 +283,14 @@ def test_stop_wins_and_teleop_drives_the_same_parameters(app):
     app.teleop(1, direction_deg=0.0, turn=TURN_OPTIONS["right (-1)"])
     assert app.params.turn_direction == -1
     app.stop_robot()  # anyone may stop, control or not
-    assert wait_for(lambda: app.runner.latest.mode.value == "paused")
+    assert wait_for(lambda: app.control.latest.mode.value == "paused")
 
 
 def test_a_failing_callback_is_caught_and_shown(app, monkeypatch):
     monkeypatch.setattr(app.panel, "changes_for", lambda *_: 1 / 0)  # a bug in a callback
     edit(app, "beta", 2.5)
     assert "ZeroDivisionError" in app.last_error
-    assert app.runner.running
+    assert app.control.running
 
 
 def test_fast_joint_poser_matches_viser_urdf_update(app):
@@ -342,11 +342,11 @@ def test_plots_start_afresh_on_reset_and_on_a_gait_switch(app):
         app.reset()
         t = app.plots.phase_plot.data[0]
         assert np.isnan(app.plots.phase_plot.data[1]).all() and len(t) == 2  # empty at once
-        assert wait_for(lambda: len(app.runner.history()[0]) > 30, timeout=20.0)
+        assert wait_for(lambda: len(app.control.history()[0]) > 30, timeout=20.0)
         assert wait_for(lambda: not np.isnan(app.plots.phase_plot.data[1]).all(), timeout=20.0)
         t = app.plots.phase_plot.data[0]
-        assert t[0] >= 0.0 and t[-1] <= app.runner.latest.t  # the new run only, status time
-        switched = app.runner.latest.t
+        assert t[0] >= 0.0 and t[-1] <= app.control.latest.t  # the new run only, status time
+        switched = app.control.latest.t
         edit(app, "gait", "walk")
         assert wait_for(lambda: app.plots.phase_plot.data[0][0] >= switched, timeout=20.0)
     finally:
@@ -379,14 +379,14 @@ def test_hardware_panel_arms_and_any_browser_can_e_stop():
         backend = SerialBackend(model, emulator.device)
         app = GaitlabApp(Runner(GaitGenerator(model), backend), port=0)
         try:
-            assert wait_for(lambda: app.runner.latest.mode == RunMode.DISARMED)
-            app._command(SimpleNamespace(client=SimpleNamespace(client_id=1)), app.runner.arm)
+            assert wait_for(lambda: app.control.latest.mode == RunMode.DISARMED)
+            app._command(SimpleNamespace(client=SimpleNamespace(client_id=1)), app.control.arm)
             assert wait_for(lambda: backend.status.armed, timeout=5.0)
-            assert wait_for(lambda: app.runner.latest.mode.value in ("standing_up", "running"))
+            assert wait_for(lambda: app.control.latest.mode.value in ("standing_up", "running"))
             # Browser 2 does not hold control, but the e-stop works for everyone.
             app._on_estop(SimpleNamespace(client=SimpleNamespace(client_id=2)))
             assert wait_for(lambda: backend.status.estopped, timeout=5.0)
-            assert wait_for(lambda: app.runner.latest.mode == RunMode.DISARMED)
+            assert wait_for(lambda: app.control.latest.mode == RunMode.DISARMED)
             assert emulator.wait_for(lambda e: e.state.name == "ESTOP", timeout=5.0)
         finally:
             app.close()

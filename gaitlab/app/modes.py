@@ -46,9 +46,7 @@ class RunMode(str, enum.Enum):
 
 M = RunMode  # short name for the tables
 TRANSITIONS: dict[RunMode, frozenset[RunMode]] = {
-    M.STANDING_UP: frozenset(
-        {M.STANDING_UP, M.RUNNING, M.PAUSING, M.PAUSED, M.FALLEN, M.DISARMED}
-    ),
+    M.STANDING_UP: frozenset({M.STANDING_UP, M.RUNNING, M.PAUSING, M.PAUSED, M.FALLEN, M.DISARMED}),
     M.RUNNING: frozenset({M.STANDING_UP, M.PAUSING, M.PAUSED, M.FALLEN, M.DISARMED}),
     M.PAUSING: frozenset({M.STANDING_UP, M.RUNNING, M.PAUSED, M.FALLEN, M.DISARMED}),
     M.PAUSED: frozenset({M.STANDING_UP, M.RUNNING, M.FALLEN, M.DISARMED}),
@@ -135,4 +133,3 @@ def refusal(command: Command, mode: RunMode, *, hardware: bool) -> str | None:
             return "arm: already armed"
         return f"{command.value}: not while {_WHY[mode]}"
     return None
-

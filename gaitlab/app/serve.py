@@ -1,7 +1,9 @@
-"""``gaitlab serve`` (and plain ``gaitlab``): build a backend and a runner, serve the web app.
+"""``gaitlab serve`` (and plain ``gaitlab``): start the control process, serve the web app.
 
-Ctrl-C shuts down cleanly: the render loop and the control loop stop, the backend is closed
-(an e-stop is sent to real hardware first), and the port is freed.
+The control loop (runner, generator, backend, serial I/O) runs in a process of its own
+(:mod:`gaitlab.app.control`); this process serves the page. Ctrl-C or SIGTERM shuts both down
+cleanly: the render loop stops, the control process stops its loop, sends an e-stop to real
+hardware and closes the backend (the serial port is freed), and the web port is freed.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import signal
 import sys
 import threading
 
+from gaitlab.app.control.config import BACKEND_KINDS, ControlConfig
 from gaitlab.app.web.access import TOKEN_ENV, is_loopback_host
 from gaitlab.errors import GaitlabError
 
@@ -19,7 +22,7 @@ __all__ = ["add_serve_arguments", "run_serve"]
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("sim", "kinematic", "serial")
+BACKENDS = BACKEND_KINDS
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,44 +61,34 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gui", action="store_true", help="also open PyBullet's own window (sim)")
 
 
-def build_backend(args: argparse.Namespace, model):  # noqa: ANN001, ANN201
-    if args.backend == "kinematic":
-        from gaitlab.backends.kinematic import KinematicBackend
-
-        return KinematicBackend(model)
-    if args.backend == "sim":
-        from gaitlab.backends.pybullet_backend import PyBulletBackend
-
-        return PyBulletBackend(model, gui=args.gui)
-    if not args.device:
-        raise GaitlabError(
-            "--backend serial needs --device (see `gaitlab ports`, `gaitlab emulate`)"
-        )
-    from gaitlab.serial.backend import SerialBackend
-    from gaitlab.serial.calibration import default_calibration_path, load_calibration
-
-    kwargs = {"baud": args.baud}
-    calibration = args.calibration or default_calibration_path(model)
-    if args.calibration or default_calibration_path(model).is_file():
-        kwargs["calibration"] = load_calibration(calibration, model)
-        log.info("calibration: %s", calibration)
-    else:
-        log.warning(
-            "no calibration file at %s: using the URDF limits and zero offsets", calibration
-        )
-    return SerialBackend(model, args.device, **kwargs)
+def control_config(args: argparse.Namespace, params) -> ControlConfig:  # noqa: ANN001
+    """What the control process builds, from the command line."""
+    return ControlConfig(
+        robot=args.robot,
+        params=params,
+        backend=args.backend,
+        device=args.device or "",
+        baud=args.baud,
+        calibration=args.calibration,
+        gui=args.gui,
+    )
 
 
 def run_serve(args: argparse.Namespace) -> int:
+    # Ctrl-C and SIGTERM end the wait loop below (even where a shell started us with SIGINT
+    # ignored), and shutdown then runs in this thread, in order. Installed first: a Ctrl-C
+    # during a slow first start (numba compiling) stops the start-up too.
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     from gaitlab.core.jit import ensure_compiled
 
     # Load the compiled kernels (numba, from its on-disk cache) while the web app is imported:
     # the robot model below waits for them (ensure_compiled is thread-safe and runs once).
     threading.Thread(target=ensure_compiled, name="gaitlab-jit", daemon=True).start()
-    from gaitlab.app.runner import Runner
+    from gaitlab.app.control import ControlProcess
     from gaitlab.app.web import GaitlabApp
     from gaitlab.robot.catalog import load_robot
-    from gaitlab.robot.generator import GaitGenerator
     from gaitlab.robot.presets import PresetLibrary
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -107,11 +100,16 @@ def run_serve(args: argparse.Namespace) -> int:
     preset = library.resolve(args.preset)
     model = load_robot(args.robot)
     model.check_body_height(preset.params.body_height)
-    backend = build_backend(args, model)
+    config = control_config(args, preset.params)
+    if config.backend == "serial" and args.calibration:
+        from gaitlab.serial.calibration import load_calibration
+
+        load_calibration(args.calibration, model)  # a bad file: one line, before anything starts
+    # The control loop runs in a process of its own; this one serves the page.
+    control = ControlProcess(config, model).start()
     try:
-        runner = Runner(GaitGenerator(model, preset.params), backend)
         app = GaitlabApp(
-            runner,
+            control,
             host=args.host,
             port=args.port,
             presets=library,
@@ -119,9 +117,23 @@ def run_serve(args: argparse.Namespace) -> int:
             allow_origins=args.allow_origin,
         )
     except BaseException:
-        backend.close()
+        control.close()
         raise
-    print(f"gaitlab: {model.name}, backend {backend.name}, preset {preset.name}", flush=True)
+    try:
+        while not stop.is_set() and not control.wait_ready(timeout=0.2):
+            pass  # the control process is still starting (a cold numba cache compiles)
+        if stop.is_set():
+            app.close()
+            print("gaitlab: stopped", flush=True)
+            return 130
+    except BaseException:
+        app.close()
+        raise
+    print(
+        f"gaitlab: {model.name}, backend {config.backend}, preset {preset.name} "
+        f"(control process {control.pid})",
+        flush=True,
+    )
     print(f"gaitlab: listening on {', '.join(app.bound_addresses())}", flush=True)
     if not is_loopback_host(args.host):
         print(
@@ -131,11 +143,6 @@ def run_serve(args: argparse.Namespace) -> int:
         )
     for url in app.urls():
         print(f"gaitlab: open {url}", flush=True)
-    stop = threading.Event()
-    # Explicit handlers: Ctrl-C and SIGTERM both end the loop below (even where a shell started
-    # us with SIGINT ignored), and shutdown then runs in this thread, in order.
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         while not stop.wait(0.5):
             pass

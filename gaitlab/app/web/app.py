@@ -1,9 +1,10 @@
 """The gaitlab web app: one viser server around a running :class:`Runner`.
 
 Data flow: a widget change -> :meth:`GaitlabApp.change_params` (validates, builds a new
-immutable :class:`GaitParams`, hands it to the runner's mailbox) -> the control loop swaps it in
-at its next tick. A button -> a runner command (pause, resume, reset, ...). UI callbacks never
-touch the backend, the generator or the simulator. A render thread reads the runner's latest
+immutable :class:`GaitParams`, hands it to the control loop) -> the loop swaps it in at its next
+tick. A button -> a runner command (pause, resume, reset, ...). The app talks to the loop only
+through its control handle (:mod:`gaitlab.app.control`): in ``gaitlab serve`` the loop runs in a
+process of its own and the app never touches the backend. A render thread reads the newest
 snapshot at 30 Hz and poses the scene; it is decoupled from the 300 Hz control loop.
 
 Several browsers may be open: all see the robot; one at a time holds control
@@ -26,6 +27,7 @@ from typing import TYPE_CHECKING, Any, assert_never
 import numpy as np
 import viser
 
+from gaitlab.app.control import ControlProcess, LocalControl
 from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.app.web import viser_guard
 from gaitlab.app.web.access import AccessPolicy
@@ -80,10 +82,11 @@ CAMERA_REFRESH_FRAMES = 15
 
 
 class GaitlabApp(PresetTab):
-    """The web UI around ``runner`` (which the app starts in real time and stops on close).
+    """The web UI around a control loop (which the app starts in real time and stops on close).
 
     Args:
-        runner: the control loop (built with the backend of the caller's choice).
+        control: the control loop: a :class:`ControlProcess` (its own process), or a
+            :class:`Runner` (run in this process, wrapped in a :class:`LocalControl`).
         host, port: where to serve; port 0 picks a free port (see :attr:`port`). A port in
             use is an error (viser alone would silently take the next one).
         presets: the preset library (bundled + the user's).
@@ -98,7 +101,7 @@ class GaitlabApp(PresetTab):
 
     def __init__(
         self,
-        runner: Runner,
+        control: Runner | LocalControl | ControlProcess,
         *,
         host: str = "127.0.0.1",
         port: int = 8080,
@@ -108,12 +111,14 @@ class GaitlabApp(PresetTab):
         token: str | None = None,
         tune_executor: Callable[[int], EpisodeExecutor] | None = None,
     ) -> None:
-        self.runner = runner
+        if isinstance(control, Runner):
+            control = LocalControl(control, start=False)
+        self.control = control
         self._tune_executor = tune_executor
-        self.model = runner.generator.model
+        self.model = control.model
         self.presets = presets if presets is not None else PresetLibrary()
         self.lock = ControlLock()
-        self._params: GaitParams = runner.params
+        self._params: GaitParams = control.params
         self._edit_lock = threading.Lock()
         self._render_paused = threading.Event()
         self._stop = threading.Event()
@@ -135,7 +140,7 @@ class GaitlabApp(PresetTab):
         self._adopt_standing_height(preset_name)
         self._odometry_note = (
             ""
-            if runner.backend.has_physics
+            if control.info.has_physics
             else "no physics: the body moves as the feet would carry it without slipping"
         )
 
@@ -161,15 +166,15 @@ class GaitlabApp(PresetTab):
         self._render_thread = threading.Thread(
             target=self._render_loop, name="gaitlab-render", daemon=True
         )
-        if not runner.running:
-            runner.start()
+        if isinstance(control, LocalControl) and not control.running:
+            control.runner.start()
         self._render_thread.start()
 
     # -- GUI --------------------------------------------------------------------------------
 
     def _build_gui(self, preset_name: str) -> None:
         gui = self.server.gui
-        backend = self.runner.backend
+        backend = self.control.info
         gui.add_markdown(f"**gaitlab** · {self.model.name} · backend `{backend.name}`")
         # The status line and its one button, above everything: always in view.
         self._state_md = gui.add_markdown("● **starting**")
@@ -247,17 +252,15 @@ class GaitlabApp(PresetTab):
             arm = gui.add_button("Arm (starts from the measured pose)", color="green")
             disarm = gui.add_button("Disarm")
             clear = gui.add_button("Clear e-stop (stays disarmed)")
-            arm.on_click(lambda e: self._command(e, self.runner.arm))
-            disarm.on_click(lambda e: self._command(e, self.runner.disarm))
-            clear.on_click(lambda e: self._command(e, self.runner.clear_estop))
+            arm.on_click(lambda e: self._command(e, self.control.arm))
+            disarm.on_click(lambda e: self._command(e, self.control.disarm))
+            clear.on_click(lambda e: self._command(e, self.control.clear_estop))
         with gui.add_folder("Connection"):
-            self._device_txt = gui.add_text(
-                "Port", initial_value=str(getattr(self.runner.backend, "device", ""))
-            )
+            self._device_txt = gui.add_text("Port", initial_value=self.control.info.device)
             reconnect = gui.add_button("Reconnect")
             reconnect.on_click(
                 lambda e: self._command(
-                    e, lambda: self.runner.reconnect(str(self._device_txt.value) or None)
+                    e, lambda: self.control.reconnect(str(self._device_txt.value) or None)
                 )
             )
             self._link_md = gui.add_markdown("")
@@ -288,7 +291,7 @@ class GaitlabApp(PresetTab):
 
     @guarded
     def _on_estop(self, event: viser.GuiEvent) -> None:
-        self.runner.estop()  # anyone, always
+        self.control.estop()  # anyone, always
 
     @guarded
     def _on_jog(self, event: viser.GuiEvent, sign: float) -> None:
@@ -300,7 +303,7 @@ class GaitlabApp(PresetTab):
             self._jog_offsets[leg, joint] = 0.0
         else:
             self._jog_offsets[leg, joint] += sign * float(self._jog_step.value)
-        self.runner.set_jog(self._jog_offsets)
+        self.control.set_jog(self._jog_offsets)
         self._jog_md.content = f"{self._jog_joint.value}: offset {self._jog_offsets[leg, joint]:+.2f} rad from the held pose (applied at 0.5 rad/s while paused)."
 
     # -- connections and the control lock --------------------------------------------------
@@ -333,7 +336,7 @@ class GaitlabApp(PresetTab):
         self._control_buttons.pop(client.client_id, None)
         if self.lock.drop(client.client_id):
             log.info("controlling browser #%s left: stopping the robot in place", client.client_id)
-            self.runner.pause()
+            self.control.pause()
 
     def _take(self, client: viser.ClientHandle | None) -> None:
         if client is None:
@@ -397,10 +400,10 @@ class GaitlabApp(PresetTab):
     def _set_params(self, make: Callable[[GaitParams], GaitParams]) -> GaitParams:
         with self._edit_lock:
             new = make(self._params)
-            self.runner.set_params(new)  # validates (body height vs the robot): may raise
+            self.control.set_params(new)  # validates (body height vs the robot): may raise
             old, self._params = self._params, new
         if new.gait != old.gait or new.phase_offsets != old.phase_offsets:
-            latest = self.runner.latest
+            latest = self.control.latest
             self.plots.clear(latest.t if latest is not None else 0.0)  # one gait per plot
         self.panel.show(new)
         self.scene.set_preview(preview_cycle(self.model, new))
@@ -457,7 +460,7 @@ class GaitlabApp(PresetTab):
 
     def reset(self) -> None:
         """Back to the start pose; the paths, trails and plots start afresh."""
-        self.runner.reset()
+        self.control.reset()
         self.scene.reset_paths()
         self.plots.clear(-math.inf)
         self._measured_period = None
@@ -470,17 +473,19 @@ class GaitlabApp(PresetTab):
             return
         action = view.action
         if action is Action.PAUSE:
-            self.runner.pause()
+            self.control.pause()
         elif action is Action.RUN:
-            self.runner.resume()
+            self.control.resume()
         elif action is Action.RESET:
             self.reset()
         elif action is Action.ARM:
-            self.runner.arm()
+            self.control.arm()
         elif action is Action.RECONNECT:
-            self.runner.reconnect(None)
+            self.control.reconnect(None)
         elif action is Action.CLEAR_ESTOP:
-            self.runner.clear_estop()
+            self.control.clear_estop()
+        elif action is Action.RESTART:
+            self.control.restart()
         else:
             assert_never(action)
 
@@ -489,9 +494,9 @@ class GaitlabApp(PresetTab):
         if event.client is None:
             return
         if self._may_control(event.client):
-            self.runner.set_speed(float(event.target.value))
+            self.control.set_speed(float(event.target.value))
         else:
-            self._speed.value = self.runner.speed
+            self._speed.value = self.control.speed
 
     @guarded
     def _on_stop(self, event: viser.GuiEvent) -> None:
@@ -499,7 +504,7 @@ class GaitlabApp(PresetTab):
 
     def stop_robot(self) -> None:
         """Stop in place (stride shrinks to a standing pose). Anyone may; it always wins."""
-        self.runner.pause()
+        self.control.pause()
 
     @guarded
     def _on_move(self, event: viser.GuiEvent) -> None:
@@ -524,7 +529,7 @@ class GaitlabApp(PresetTab):
             turn_direction=turn,
             stride_length=float(self._teleop_stride.value),
         )
-        self.runner.resume()
+        self.control.resume()
 
     # -- errors ------------------------------------------------------------------------------
 
@@ -569,7 +574,7 @@ class GaitlabApp(PresetTab):
                 self._followed.clear()  # a frame may have re-added a browser that just left
             if self._render_paused.is_set() and watched:
                 # The scene is frozen (tests quiesce the page), the status line stays live.
-                snap = self.runner.latest
+                snap = self.control.latest
                 try:
                     if snap is not None:
                         self._update_state_line(snap)
@@ -594,7 +599,7 @@ class GaitlabApp(PresetTab):
                 deadline = time.monotonic()
 
     def _render_frame(self) -> None:
-        snap = self.runner.latest
+        snap = self.control.latest
         if snap is None:
             return
         with self.server.atomic():
@@ -649,9 +654,13 @@ class GaitlabApp(PresetTab):
 
     def _update_state_line(self, snap: RunnerSnapshot) -> None:
         """The status line above the tabs and its button (sent only when they change)."""
-        backend = self.runner.backend
+        control = self.control
         view = describe_status(
-            snap, backend.status, needs_arming=backend.needs_arming, odometry=self._odometry_note
+            snap,
+            control.status,
+            needs_arming=control.info.needs_arming,
+            odometry=self._odometry_note,
+            lost=control.lost_reason,
         )
         previous = self._status_view
         if previous is not None and previous.markdown == view.markdown:
@@ -667,7 +676,7 @@ class GaitlabApp(PresetTab):
             f"**{snap.mode.value}** · control {snap.tick_rate:.0f} Hz · overruns {snap.overruns} · t {snap.t:.1f} s",
             f"path walked {snap.path_length:.2f} m · straight-line distance {snap.distance:.2f} m · heading {math.degrees(snap.heading):+.1f}° · gait {GAIT_LABELS.get(snap.params.gait, snap.params.gait)}",
         ]
-        t, phase, _stance = self.runner.history()
+        t, phase, _stance = self.control.history()
         keep = t >= self.plots.since
         t, phase = t[keep], phase[keep]
         m = measure_gait(t, phase) if len(t) > 10 else None
@@ -691,11 +700,11 @@ class GaitlabApp(PresetTab):
             lines.append(f"⚠ **fallen**: {snap.fall} — press Reset")
         if snap.error:
             lines.append(f"⚠ control loop error: {snap.error}")
-        status = self.runner.backend.status
+        status = self.control.status
         if not status.link_ok or status.estopped or not status.armed:
             lines.append(f"backend: {status.message}")
         self._status_md.content = "  \n".join(lines)
-        if self.runner.backend.needs_arming:
+        if self.control.info.needs_arming:
             state = (
                 "E-STOP LATCHED" if status.estopped else ("armed" if status.armed else "disarmed")
             )
@@ -705,7 +714,7 @@ class GaitlabApp(PresetTab):
             self._link_md.content = stats or "no statistics yet"
 
     def _update_plots(self) -> None:
-        self.plots.update(*self.runner.history())
+        self.plots.update(*self.control.history())
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -743,10 +752,8 @@ class GaitlabApp(PresetTab):
         self._stop.set()
         self._render_thread.join(timeout=2.0)
         self.tune.tuning.close()
-        self.runner.stop()
         try:
-            self.runner.backend.estop()
+            self.control.close()  # stops the loop; hardware: e-stop, port closed
         finally:
-            self.runner.backend.close()
             self.server.stop()
             viser_guard.unregister_policy(self.port)

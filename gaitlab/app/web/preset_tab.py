@@ -97,14 +97,14 @@ class PresetTab:
             preset = self.presets.load(preset_name)
         except GaitlabError:
             return
-        if self.runner.params != preset.params:
+        if self.control.params != preset.params:
             return  # the caller chose other values (--set, a file, code): keep them
         params, note = self._for_this_robot(preset)
         if params != self._params:
-            self.runner.set_params(params)
+            self.control.set_params(params)
             # Stand up to the new height from the start (the runner's first pose was for the
             # old one; switching heights as the gait starts would kick the robot).
-            self.runner.reset()
+            self.control.reset()
             self._params = params
             log.info("preset %s:%s", preset.name, note)
 
