@@ -28,9 +28,11 @@ import numpy as np
 import viser
 
 from gaitlab.app.control import ControlProcess, LocalControl
+from gaitlab.app.control.calibration import CalibrationAccess
 from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.app.web import viser_guard
 from gaitlab.app.web.access import AccessPolicy
+from gaitlab.app.web.calibration_panel import CalibrationPanel
 from gaitlab.app.web.callbacks import guarded
 from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.lock import ControlLock
@@ -267,44 +269,13 @@ class GaitlabApp(PresetTab):
         ghost = gui.add_checkbox("Show commanded pose (ghost)", initial_value=True)
         ghost.on_update(lambda e: self.scene.show_ghost(bool(e.target.value)))
         with gui.add_folder("Calibration (paused, armed)", expand_by_default=False):
-            names = [
-                f"{leg} {j}: {name}"
-                for leg, joints in zip(LEG_NAMES, self.model.joint_names, strict=True)
-                for j, name in enumerate(joints)
-            ]
-            self._jog_joint = gui.add_dropdown("Joint", tuple(names), initial_value=names[0])
-            self._jog_step = gui.add_slider(
-                "Step [rad]", min=0.01, max=0.1, step=0.01, initial_value=0.05
+            self.calibration = CalibrationPanel(
+                gui, CalibrationAccess(self.control), may_control=self._may_control
             )
-            minus, plus, zero = (
-                gui.add_button("− step"),
-                gui.add_button("+ step"),
-                gui.add_button("Back to zero offset"),
-            )
-            minus.on_click(lambda e: self._on_jog(e, -1.0))
-            plus.on_click(lambda e: self._on_jog(e, 1.0))
-            zero.on_click(lambda e: self._on_jog(e, 0.0))
-            self._jog_md = gui.add_markdown(
-                "Pause the gait, then move one joint at a time to check its direction and zero."
-            )
-        self._jog_offsets = np.zeros((4, 3))
 
     @guarded
     def _on_estop(self, event: viser.GuiEvent) -> None:
         self.control.estop()  # anyone, always
-
-    @guarded
-    def _on_jog(self, event: viser.GuiEvent, sign: float) -> None:
-        if not self._may_control(event.client):
-            return
-        index = tuple(self._jog_joint.options).index(self._jog_joint.value)
-        leg, joint = divmod(index, 3)
-        if sign == 0.0:
-            self._jog_offsets[leg, joint] = 0.0
-        else:
-            self._jog_offsets[leg, joint] += sign * float(self._jog_step.value)
-        self.control.set_jog(self._jog_offsets)
-        self._jog_md.content = f"{self._jog_joint.value}: offset {self._jog_offsets[leg, joint]:+.2f} rad from the held pose (applied at 0.5 rad/s while paused)."
 
     # -- connections and the control lock --------------------------------------------------
 
@@ -712,6 +683,7 @@ class GaitlabApp(PresetTab):
             self._hw_md.content = f"hardware: **{state}** · {link} · {status.message}"
             stats = " · ".join(f"{k} {v:.3g}" for k, v in sorted(status.stats.items()))
             self._link_md.content = stats or "no statistics yet"
+            self.calibration.refresh()
 
     def _update_plots(self) -> None:
         self.plots.update(*self.control.history())
