@@ -45,12 +45,15 @@ def kinematic(a1_model):
     control = ControlProcess(ControlConfig("a1", GaitParams(), backend="kinematic"), a1_model)
     control.start()
     assert control.wait_ready(120)
+    control.watch()
     yield control
     control.close()
 
 
 def test_the_watchdog_makes_safe_once_per_silence_then_gives_up():
     dog = UiWatchdog(0.0, hang_timeout=0.15, exit_timeout=5.0)
+    assert dog.check(30.0) is WatchdogAction.NONE  # the UI is still building its page
+    dog.watch(0.0)
     assert dog.check(0.1) is WatchdogAction.NONE
     assert dog.check(0.16) is WatchdogAction.SAFE
     assert dog.check(0.5) is WatchdogAction.NONE  # once per silence
@@ -83,6 +86,8 @@ def test_parameters_commands_and_refusals_cross_the_boundary(kinematic):
 
 def test_a_silent_ui_pauses_the_gait_and_says_why(kinematic):
     wait_for(lambda: kinematic.latest is not None and kinematic.latest.mode is RunMode.RUNNING)
+    wait_for(lambda: kinematic.view.ui_watchdog_trips == 0, what="a view after WATCH")
+    time.sleep(0.1)  # the poller has sent WATCH
     kinematic._stop.set()  # the UI stops asking: as if hung
     kinematic._poller.join(timeout=2.0)
     silent_since = time.monotonic()

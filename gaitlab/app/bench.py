@@ -188,52 +188,67 @@ def _renice_chromium(niceness: int = 15) -> None:
 def bench_ui(
     model: RobotModel, *, quick: bool = False, nice_browser: bool = False
 ) -> dict[str, float | int | str]:
-    """The web app with the PyBullet backend and one headless chromium connected.
+    """The web app as ``gaitlab serve`` runs it: the control loop (PyBullet) in its own process,
+    one headless chromium connected and rendering.
 
-    ``ui_frame_cpu_ms``: CPU time of the server's render thread per rendered frame (30 Hz);
-    ``param_latency_ms``: median wall time from a parameter change to the first control tick
-    that uses it; ``control_overrun_pct``: share of 300 Hz ticks that missed their deadline
-    while the browser was connected.
+    ``ui_frame_cpu_ms``: CPU time of the UI's render thread per rendered frame (30 Hz);
+    ``param_latency_ms`` (median) and ``param_latency_ms_p99``: wall time from the UI sending a
+    parameter change to the first control tick that uses it, across the process boundary;
+    ``control_overrun_pct``: share of 300 Hz ticks that missed their deadline while the browser
+    was connected; ``control_jitter_us_p99``: worst per-second 99th percentile of how late a
+    tick started; ``ui_watchdog_trips``: times the control process stopped the robot because
+    the UI went silent (goal 0).
     """
-    from gaitlab.app.runner import Runner
+    import playwright.sync_api  # noqa: F401 - imported before the watchdog runs (see below)
+
+    from gaitlab.app.control import ControlConfig, ControlProcess
     from gaitlab.app.web import GaitlabApp
     from gaitlab.app.web.browser import headless_page
-    from gaitlab.backends.pybullet_backend import PyBulletBackend
 
+    # (Importing playwright holds this process's interpreter for ~170 ms: with the control
+    # process already watching, that alone looked like a hung UI.)
     seconds = 4.0 if quick else 15.0
-    app = GaitlabApp(Runner(GaitGenerator(model, GaitParams()), PyBulletBackend(model)), port=0)
+    control = ControlProcess(ControlConfig(model.name, GaitParams(), "sim"), model)
+    app = GaitlabApp(control.start(), port=0)
     try:
+        if not control.wait_ready(120):
+            raise GaitlabError("the control process did not start")
+        control.watch()
         with headless_page(app):
             if nice_browser:
                 _renice_chromium()
             time.sleep(2.0)  # stand-up, first meshes
-            runner = app.runner
-            ticks0, overruns0 = runner.latest.tick, runner.latest.overruns
-            latencies = []
+            first = control.latest
+            latencies, jitter = [], []
             t_end = time.monotonic() + seconds
             k = 0
             while time.monotonic() < t_end:
                 k += 1
-                runner.set_params(GaitParams(stride_length=0.05 + 0.01 * (k % 3)))
+                params = GaitParams(stride_length=0.05 + 0.01 * (k % 3))
+                control.set_params(params)
                 t0 = time.monotonic()
-                while runner.last_param_latency is None or runner._pending is not None:
-                    if time.monotonic() - t0 > 1.0:
-                        break
-                    time.sleep(0.0005)
-                if runner.last_param_latency is not None:
-                    latencies.append(runner.last_param_latency)
+                while control.latest.params != params and time.monotonic() - t0 < 1.0:
+                    time.sleep(0.002)
+                if control.param_latency is not None:
+                    latencies.append(control.param_latency)
+                jitter.append(control.latest.jitter_p99)
                 time.sleep(0.2)
-            snap = runner.latest
-            ticks = snap.tick - ticks0
+            snap, view = control.latest, control.view
+            ticks = snap.tick - first.tick
+            latencies.sort()
             figures = {
                 "ui_frame_cpu_ms": round(app.frame_cpu_ms or float("nan"), 2),
                 "ui_frames_per_s": round(app.frames / max(1e-9, snap.t), 1),
                 "param_latency_ms": round(1000 * statistics.median(latencies), 2),
-                "param_latency_ms_max": round(1000 * max(latencies), 2),
-                "control_overrun_pct": round(
-                    100.0 * (snap.overruns - overruns0) / max(1, ticks), 2
+                "param_latency_ms_p99": round(
+                    1000 * latencies[int(0.99 * (len(latencies) - 1))], 2
                 ),
+                "control_overrun_pct": round(
+                    100.0 * (snap.overruns - first.overruns) / max(1, ticks), 2
+                ),
+                "control_jitter_us_p99": round(1e6 * max(jitter), 1),
                 "control_rate_hz": round(snap.tick_rate, 1),
+                "ui_watchdog_trips": view.ui_watchdog_trips if view is not None else -1,
                 "ui_seconds_timed": seconds,
             }
     except GaitlabError as exc:
@@ -241,6 +256,53 @@ def bench_ui(
     finally:
         app.close()
     return figures
+
+
+def bench_serial_under_ui_load(
+    model: RobotModel, *, pages: int = 5, nice_browser: bool = False
+) -> dict[str, float | str]:
+    """``serial_link_lost_under_ui_load``: link-lost events while ``pages`` headless browsers
+    load the page one after another, with the serial backend (armed, trotting) on the firmware
+    emulator in a process of its own and the control loop in the control process (goal 0)."""
+    from gaitlab.app.control import ControlConfig, ControlProcess
+    from gaitlab.app.web import GaitlabApp
+    from gaitlab.app.web.browser import headless_page
+    from gaitlab.serial.process import emulator_process
+
+    try:
+        with emulator_process(model.name) as device:
+            config = ControlConfig(model.name, GaitParams(), "serial", device=device)
+            control = ControlProcess(config, model)
+            app = GaitlabApp(control.start(), port=0)
+            try:
+                if not control.wait_ready(120):
+                    raise GaitlabError("the control process did not start")
+                control.watch()
+                deadline = time.monotonic() + 20.0
+                while not control.status.link_ok and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                control.arm()
+                while not control.status.armed and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                losses0 = control.status.stats.get("link_losses", 0.0)
+                for _ in range(pages):
+                    with headless_page(app) as page:
+                        if nice_browser:
+                            _renice_chromium()
+                        page.wait_for_load_state("load")
+                        time.sleep(1.0)
+                time.sleep(0.5)
+                status = control.status
+                return {
+                    "serial_link_lost_under_ui_load": int(
+                        status.stats.get("link_losses", 0.0) - losses0
+                    ),
+                    "serial_under_ui_load_armed_at_end": int(status.armed),
+                }
+            finally:
+                app.close()
+    except GaitlabError as exc:
+        return {"serial_ui_error": str(exc)}
 
 
 def run_bench(
@@ -272,6 +334,12 @@ def run_bench(
         figures.update(bench_tune(model, quick=quick))
     if "ui" in sections:
         figures.update(bench_ui(model, quick=quick))
+        pages = 2 if quick else 5
+        figures.update(bench_serial_under_ui_load(model, pages=pages))
+        niced = bench_serial_under_ui_load(model, pages=pages, nice_browser=True)
+        figures["serial_link_lost_under_ui_load_browser_niced"] = niced.get(
+            "serial_link_lost_under_ui_load", -1
+        )
         niced = bench_ui(model, quick=quick, nice_browser=True)
         figures["control_overrun_pct_browser_niced"] = niced.get(
             "control_overrun_pct", float("nan")

@@ -131,6 +131,9 @@ class RunnerSnapshot:
     path_length: float = 0.0
     """Length of the path the base walked since the last reset, in the ground plane [m]
     (:attr:`distance` is the straight line from the start)."""
+    jitter_p99: float = 0.0
+    """Real-time mode: 99th percentile of how late a tick started after its deadline [s],
+    over the last second (0 when running as fast as possible)."""
 
     @property
     def distance(self) -> float:
@@ -181,6 +184,7 @@ class Runner:
         self._stop = threading.Event()
         self._latest: RunnerSnapshot | None = None
         self._speed = 1.0
+        self._jitter_p99 = 0.0
         self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             maxlen=HISTORY_TICKS
         )
@@ -697,6 +701,7 @@ class Runner:
             error=error or self._command_error or self._feedback_error(),
             feedback=self._feedback,
             path_length=self._path_length,
+            jitter_p99=self._jitter_p99,
         )
         self._latest = snap
         if self.on_tick is not None:
@@ -751,7 +756,9 @@ class Runner:
         clock = time.monotonic
         next_deadline = clock() + self.backend.dt / self._speed
         window_start, window_ticks = clock(), 0
+        lateness: list[float] = []
         while not self._stop.is_set():
+            lateness.append(max(0.0, clock() - (next_deadline - self.backend.dt / self._speed)))
             try:
                 self.step()
             except Exception as exc:  # the loop must survive anything a tick throws
@@ -769,6 +776,8 @@ class Runner:
             if now - window_start >= 1.0:
                 self._rate = window_ticks / (now - window_start)
                 window_start, window_ticks = now, 0
+                self._jitter_p99 = float(np.percentile(lateness, 99))
+                lateness.clear()
             delay = next_deadline - clock()
             if delay > 0:
                 self._stop.wait(delay)

@@ -100,6 +100,9 @@ def run_serve(args: argparse.Namespace) -> int:
     preset = library.resolve(args.preset)
     model = load_robot(args.robot)
     model.check_body_height(preset.params.body_height)
+    if stop.is_set():  # Ctrl-C while the robot model loaded (a cold start compiles first)
+        print("gaitlab: stopped", flush=True)
+        return 130
     config = control_config(args, preset.params)
     if config.backend == "serial" and args.calibration:
         from gaitlab.serial.calibration import load_calibration
@@ -126,6 +129,7 @@ def run_serve(args: argparse.Namespace) -> int:
             app.close()
             print("gaitlab: stopped", flush=True)
             return 130
+        control.watch()  # the page is built: from now on a silent UI stops the robot
     except BaseException:
         app.close()
         raise

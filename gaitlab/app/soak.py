@@ -19,8 +19,6 @@ import threading
 import time
 from typing import Any
 
-import numpy as np
-
 from gaitlab.errors import GaitlabError
 
 __all__ = ["run_soak"]
@@ -52,12 +50,10 @@ def run_soak(
         GaitlabError: the emulator, the link or the browser could not be started (a
             BackendError is one).
     """
-    from gaitlab.app.runner import Runner
+    from gaitlab.app.control import ControlConfig, ControlProcess
     from gaitlab.app.web import GaitlabApp
     from gaitlab.robot.catalog import load_robot
-    from gaitlab.robot.generator import GaitGenerator
     from gaitlab.robot.presets import PresetLibrary
-    from gaitlab.serial.backend import SerialBackend
     from gaitlab.serial.process import emulator_process
 
     if not minutes > 0 or not reload_every > 0:
@@ -65,25 +61,25 @@ def run_soak(
     model = load_robot(robot)
     params = PresetLibrary().resolve(preset).params
     with emulator_process(robot) as device:
-        backend = SerialBackend(model, device)
+        # As `gaitlab serve` runs it: the control loop and the link in their own process.
+        control = ControlProcess(ControlConfig(robot, params, "serial", device=device), model)
+        app = GaitlabApp(control.start(), port=0)
         try:
-            app = GaitlabApp(Runner(GaitGenerator(model, params), backend), port=0)
-        except BaseException:
-            backend.close()
-            raise
-        try:
+            if not control.wait_ready(120):
+                raise GaitlabError("the control process did not start")
+            control.watch()
             return _soak(app, minutes=minutes, reload_every=reload_every)
         finally:
-            app.close()  # closes the backend too (e-stop first)
+            app.close()  # shuts the control process down (e-stop first)
 
 
 def _soak(app: Any, *, minutes: float, reload_every: float) -> dict[str, float | int]:
     from gaitlab.app.web.browser import headless_page
 
-    runner = app.runner
+    runner = app.control
 
     def status() -> Any:
-        return runner.backend.status
+        return runner.status
 
     _wait(lambda: status().link_ok, 10.0, "the serial link")
     runner.arm()
@@ -132,7 +128,5 @@ def _soak(app: Any, *, minutes: float, reload_every: float) -> dict[str, float |
         "rss_growth_mb": round(rss1 - rss0, 1),
         "thread_growth": threads1 - threads0,
         "control_overrun_pct": round(100.0 * (snap1.overruns - snap0.overruns) / ticks, 2),
-        "serial_rtt_ms_p99": round(float(np.percentile(runner.backend.rtt_samples_ms, 99)), 2)
-        if len(runner.backend.rtt_samples_ms)
-        else float("nan"),
+        "serial_rtt_ms_p99": round(stats1.get("rtt_ms_p99", float("nan")), 2),
     }

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import serial
 
 from gaitlab.backends.base import BackendError
+from gaitlab.realtime import raise_thread_priority
 from gaitlab.serial import codes as c
 from gaitlab.serial import messages as m
 from gaitlab.serial.codes import ErrorCode, State, code_name
@@ -36,6 +37,10 @@ HELLO_RETRY_INTERVAL = 0.2
 SESSION_JOIN_TIMEOUT = 2.0
 """A new session waits at most this long [s] for the previous one's thread to let go of the
 port (its waits wake at once on cancellation; writes are bounded by ``write_timeout``)."""
+IO_RT_PRIORITY = 9
+"""SCHED_FIFO priority of the link's I/O thread where allowed (the control loop has 10)."""
+IO_NICENESS = -10
+"""Niceness asked for instead, where real-time priority is not allowed."""
 
 
 ACK_RETRIES = 6
@@ -153,6 +158,10 @@ class SessionIO:
 
     def _session_main(self, session: Session, previous: Session | None) -> None:
         """The session's thread: open, handshake, I/O loop; close the port whatever happens."""
+        # The link's watchdogs (100 ms) must not starve behind a browser on the same machine
+        # (chromium raises its GPU process's priority): as the control thread does, ask for a
+        # real-time priority where allowed (just below the control loop's), else a lower nice.
+        raise_thread_priority(IO_RT_PRIORITY, IO_NICENESS)
         port: serial.SerialBase | None = None
         try:
             if previous is not None and previous.thread is not None:

@@ -23,6 +23,8 @@ class Op(str, enum.Enum):
 
     HEARTBEAT = "heartbeat"
     """[None] Nothing but "the UI is alive"."""
+    WATCH = "watch"
+    """[None] The UI is up: from now on its silence counts (see :class:`UiWatchdog`)."""
     VIEW = "view"
     """[None] -> :class:`ControlView`: the newest snapshot and the backend's status."""
     HISTORY = "history"
@@ -86,7 +88,15 @@ class UiWatchdog:
         self.exit_timeout = exit_timeout
         self._last = now
         self._tripped = False
+        self.watching = False
+        """Silence counts only once the UI said it is up (:meth:`watch`): while it builds its
+        page it may hold its interpreter for longer than ``hang_timeout`` (loading meshes)."""
         self.trips = 0
+
+    def watch(self, now: float) -> None:
+        """The UI is up: watch it from now on."""
+        self.watching = True
+        self.seen(now)
 
     def seen(self, now: float) -> None:
         """A request arrived."""
@@ -99,6 +109,8 @@ class UiWatchdog:
     def check(self, now: float) -> WatchdogAction:
         """What to do now: SAFE once when the silence passes ``hang_timeout``, EXIT after
         ``exit_timeout``."""
+        if not self.watching:
+            return WatchdogAction.NONE
         quiet = now - self._last
         if quiet > self.exit_timeout:
             return WatchdogAction.EXIT

@@ -31,6 +31,7 @@ from gaitlab.errors import (
     PresetError,
     RobotModelError,
 )
+from gaitlab.realtime import raise_thread_priority
 from gaitlab.robot.model import RobotModel
 
 __all__ = ["ControlLost", "ControlProcess", "LocalControl"]
@@ -39,6 +40,8 @@ log = logging.getLogger(__name__)
 
 VIEW_RATE = 50.0
 """Views fetched per second by the UI process (also its heartbeat)."""
+POLL_RT_PRIORITY, POLL_NICENESS = 8, -10
+"""Priority of the view/heartbeat thread where allowed."""
 REPLY_TIMEOUT = 2.0
 """A request unanswered for this long [s] means the control process is lost."""
 START_TIMEOUT = 120.0
@@ -105,6 +108,9 @@ class LocalControl(_Commands):
     @property
     def alive(self) -> bool:
         return True
+
+    def watch(self) -> None:
+        """Nothing to watch: the loop runs in this process."""
 
     @property
     def running(self) -> bool:
@@ -200,6 +206,7 @@ class ControlProcess(_Commands):
         self._process: multiprocessing.process.BaseProcess | None = None
         self._view: ControlView | None = None
         self._ready = threading.Event()
+        self._watch = threading.Event()
         self._start_error: str | None = None
         self._stop = threading.Event()
         self._poller: threading.Thread | None = None
@@ -246,6 +253,12 @@ class ControlProcess(_Commands):
         if self._start_error is not None:
             raise GaitlabError(self._start_error)
         return True
+
+    def watch(self) -> None:
+        """The UI is up (its page built): from now on the control process makes the robot
+        safe when this process goes silent. Until then only its death counts. Kept across
+        :meth:`restart`."""
+        self._watch.set()
 
     @property
     def alive(self) -> bool:
@@ -313,9 +326,15 @@ class ControlProcess(_Commands):
             return
         _info, self.pid = value
         self._ready.set()
+        # The heartbeat: prompt even with a browser busy on the same cores (where allowed).
+        raise_thread_priority(POLL_RT_PRIORITY, POLL_NICENESS)
         period = 1.0 / VIEW_RATE
+        watching = False
         while not self._stop.wait(period):
             try:
+                if self._watch.is_set() and not watching:
+                    self._call(Op.WATCH, None)
+                    watching = True
                 self._view = self._call(Op.VIEW, None)
             except ControlLost:
                 return

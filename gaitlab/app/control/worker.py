@@ -27,6 +27,7 @@ from gaitlab.app.control.channel import ControlView, Op, Reply, UiWatchdog, Watc
 from gaitlab.app.control.config import BackendInfo, ControlConfig, build_runner, calibration_path
 from gaitlab.app.modes import Command
 from gaitlab.errors import GaitlabError
+from gaitlab.realtime import raise_thread_priority
 
 __all__ = ["SAFE_WAIT", "control_main"]
 
@@ -34,6 +35,8 @@ log = logging.getLogger(__name__)
 
 POLL_INTERVAL = 0.01
 """The request loop looks at the watchdog at least this often [s]."""
+REQUEST_RT_PRIORITY, REQUEST_NICENESS = 8, -10
+"""Priority of the request thread where allowed (the control loop has 10, serial I/O 9)."""
 SAFE_WAIT = 0.15
 """After the UI died: how long [s] to let the control thread hold and disarm before the backend
 is closed."""
@@ -56,7 +59,7 @@ class _Control:
     def dispatch(self, op: Op, arg: object) -> object:
         """One request -> its reply value (exhaustive over :class:`Op`)."""
         runner = self.runner
-        if op is Op.HEARTBEAT:
+        if op in (Op.HEARTBEAT, Op.WATCH):
             return None
         if op is Op.VIEW:
             return ControlView(
@@ -128,6 +131,8 @@ def control_main(
     terminate = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: terminate.set())
     logging.basicConfig(level=log_level, format="%(levelname)s %(name)s [control]: %(message)s")
+    # This thread answers the UI and runs its watchdog: above a busy browser, below the loop.
+    raise_thread_priority(REQUEST_RT_PRIORITY, REQUEST_NICENESS)
     try:
         control = _Control(config, conn)
     except Exception as exc:  # reported to the UI, which says it in one line
@@ -150,8 +155,10 @@ def control_main(
                 break
             now = time.monotonic()
             if message is not None:
-                watchdog.seen(now)
                 op, arg = message
+                if op is Op.WATCH:
+                    watchdog.watch(now)
+                watchdog.seen(now)
                 try:
                     value = control.dispatch(Op(op), arg)
                     reply = (Reply.OK, value)
