@@ -347,7 +347,7 @@ class CalibrationPanel:
         done = sum(step is CalibrationStep.DONE for step in self.steps.values())
         self._update(self.progress_md, f"**Progress {done}/12** · " + " · ".join(legs))
         reason = self._not_ready_reason()
-        ready = "" if reason is None else f"\n\n⏸ Buttons are off: {reason}."
+        ready = "" if reason is None else f"\n\n⚠ Buttons are off: {reason}."
         text = flow.STEP_INSTRUCTIONS[self.steps[joint]]
         ghost = "\n\nThe blue ghost is the commanded pose; the solid robot is the measured one."
         self._update(self.instructions_md, text + ghost + ready)
