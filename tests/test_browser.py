@@ -11,20 +11,18 @@ detection (which runs only for backends with physics) can be seen on the page.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
-import math
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes import TippingBackend
 
 from gaitlab.app.runner import RunMode, Runner
 from gaitlab.app.web import GaitlabApp
 from gaitlab.app.web.browser import CHROMIUM, headless_page
-from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.presets import PresetLibrary
@@ -37,21 +35,6 @@ if not os.path.exists(CHROMIUM):
     pytest.skip("Debian chromium is not installed", allow_module_level=True)
 
 TIMEOUT_MS = 60_000
-
-
-class TippingBackend(KinematicBackend):
-    """Kinematic, but counted as physical (the runner detects falls) and able to tip over."""
-
-    has_physics = True
-    tipped = False
-
-    def _measure(self, q):
-        state = super()._measure(q)
-        if self.tipped:  # rolled 90 degrees onto its side
-            side = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
-            state = dataclasses.replace(state, base_orientation=side)
-            self._state = state
-        return state
 
 
 WATCH_FOR_FALL = """() => {

@@ -8,16 +8,13 @@ why; an accepted one leads only to modes the table allows.
 
 from __future__ import annotations
 
-import dataclasses
-import math
-
 import numpy as np
 import pytest
+from fakes import TippingBackend
 
 from gaitlab.app.modes import ALLOWED, TRANSITIONS, Command, RunMode, refusal
 from gaitlab.app.runner import GAIT_RAMP_TIME, Runner
 from gaitlab.backends.base import BackendStatus
-from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.errors import GaitlabError
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
@@ -25,22 +22,7 @@ from gaitlab.robot.generator import GaitGenerator
 STAND_UP = 0.05
 
 
-class Tipping(KinematicBackend):
-    """Kinematic, counted as physical (falls are detected), and able to tip over."""
-
-    has_physics = True
-    tipped = False
-
-    def _measure(self, q):
-        state = super()._measure(q)
-        if self.tipped:  # rolled 90 degrees onto its side
-            side = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
-            state = dataclasses.replace(state, base_orientation=side)
-            self._state = state
-        return state
-
-
-class FakeHardware(Tipping):
+class FakeHardware(TippingBackend):
     """Kinematic joints, but armed only on request, like a real robot."""
 
     name = "fake-hardware"
@@ -84,7 +66,7 @@ def model():
 
 def runner_in(model, mode: RunMode, *, hardware: bool) -> Runner:
     """A runner brought to ``mode`` the way a user would get there."""
-    backend = FakeHardware(model) if hardware else Tipping(model)
+    backend = FakeHardware(model) if hardware else TippingBackend(model)
     runner = Runner(GaitGenerator(model), backend, stand_up_time=STAND_UP)
     if hardware:
         runner.step()

@@ -21,8 +21,9 @@ they make sense, and never refused for lack of control of the page (that is the 
 from __future__ import annotations
 
 import enum
+from typing import Any
 
-__all__ = ["TRANSITIONS", "Command", "RunMode", "allowed_modes", "refusal"]
+__all__ = ["TRANSITIONS", "Command", "CommandMethods", "RunMode", "allowed_modes", "refusal"]
 
 
 class RunMode(str, enum.Enum):
@@ -133,3 +134,58 @@ def refusal(command: Command, mode: RunMode, *, hardware: bool) -> str | None:
             return "arm: already armed"
         return f"{command.value}: not while {_WHY[mode]}"
     return None
+
+
+class CommandMethods:
+    """One method per command, on top of :meth:`submit` (the runner, and the UI's handles on
+    it in this process or in the control process)."""
+
+    def submit(self, command: Command, arg: object = None) -> None:
+        raise NotImplementedError
+
+    def pause(self) -> None:
+        """Stop walking: the stride shrinks to a standing pose, then the gait freezes."""
+        self.submit(Command.PAUSE)
+
+    def resume(self) -> None:
+        """Continue the gait after a pause."""
+        self.submit(Command.RESUME)
+
+    def reset(self) -> None:
+        """Back to the start pose (stand-up again), keeping the current parameters."""
+        self.submit(Command.RESET)
+
+    def hold(self) -> None:
+        """Freeze the joint targets at once, mid-stride if need be (the UI was lost)."""
+        self.submit(Command.HOLD)
+
+    def arm(self) -> None:
+        """Arm the hardware; the stand-up then starts from the measured pose."""
+        self.submit(Command.ARM)
+
+    def disarm(self) -> None:
+        """Disarm the hardware (a simulator has nothing to disarm)."""
+        self.submit(Command.DISARM)
+
+    def estop(self) -> None:
+        """Emergency stop: executed at the start of the next tick, before anything else."""
+        self.submit(Command.ESTOP)
+
+    def clear_estop(self) -> None:
+        """Clear a latched e-stop; the robot stays disarmed."""
+        self.submit(Command.CLEAR_ESTOP)
+
+    def reconnect(self, device: str | None = None) -> None:
+        """Reopen the hardware link (the robot stays disarmed until armed again). The control
+        loop keeps ticking while the backend connects; ``latest.state`` and the backend's
+        status show the link as it is."""
+        self.submit(Command.RECONNECT, device)
+
+    def set_jog(self, offsets: Any) -> None:
+        """Calibration: joint offsets (4, 3) [rad] added to the held pose while paused (moved
+        at the runner's ``JOG_SPEED``). Refused (with the reason shown) unless paused.
+
+        Raises:
+            GaitlabError: non-finite offsets or any larger than the runner's ``MAX_JOG`` [rad].
+        """
+        self.submit(Command.SET_JOG, offsets)

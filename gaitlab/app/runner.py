@@ -42,7 +42,7 @@ from typing import assert_never
 
 import numpy as np
 
-from gaitlab.app.modes import TRANSITIONS, Command, RunMode, refusal
+from gaitlab.app.modes import TRANSITIONS, Command, CommandMethods, RunMode, refusal
 from gaitlab.backends.base import Backend, RobotState
 from gaitlab.core.feedback import (
     Attitude,
@@ -146,7 +146,7 @@ class RunnerSnapshot:
         return float(self.state.rpy[2])
 
 
-class Runner:
+class Runner(CommandMethods):
     """Steps a :class:`GaitGenerator` (one robot) and a :class:`Backend` at the backend's rate.
 
     Args:
@@ -236,53 +236,6 @@ class Runner:
         if command is Command.SET_JOG:
             arg = _checked_jog(arg)
         self._commands.put((command, arg))
-
-    def pause(self) -> None:
-        """Stop walking: the stride shrinks to a standing pose, then the gait freezes."""
-        self.submit(Command.PAUSE)
-
-    def resume(self) -> None:
-        """Continue the gait after a pause."""
-        self.submit(Command.RESUME)
-
-    def reset(self) -> None:
-        """Back to the start pose (stand-up again), keeping the current parameters."""
-        self.submit(Command.RESET)
-
-    def hold(self) -> None:
-        """Freeze the joint targets at once, mid-stride if need be (the UI was lost)."""
-        self.submit(Command.HOLD)
-
-    def arm(self) -> None:
-        """Arm the hardware; the stand-up then starts from the measured pose."""
-        self.submit(Command.ARM)
-
-    def disarm(self) -> None:
-        """Disarm the hardware (a simulator has nothing to disarm)."""
-        self.submit(Command.DISARM)
-
-    def estop(self) -> None:
-        """Emergency stop: executed at the start of the next tick, before anything else."""
-        self.submit(Command.ESTOP)
-
-    def clear_estop(self) -> None:
-        """Clear a latched e-stop; the robot stays disarmed."""
-        self.submit(Command.CLEAR_ESTOP)
-
-    def reconnect(self, device: str | None = None) -> None:
-        """Reopen the hardware link (the robot stays disarmed until armed again). The control
-        loop keeps ticking while the backend connects; ``latest.state`` and the backend's
-        status show the link as it is."""
-        self.submit(Command.RECONNECT, device)
-
-    def set_jog(self, offsets: np.ndarray | None) -> None:
-        """Calibration: joint offsets (4, 3) [rad] added to the held pose while paused (moved
-        at :data:`JOG_SPEED`). Refused (with the reason shown) unless paused.
-
-        Raises:
-            GaitlabError: non-finite offsets or any larger than :data:`MAX_JOG` rad.
-        """
-        self.submit(Command.SET_JOG, offsets)
 
     @property
     def latest(self) -> RunnerSnapshot | None:

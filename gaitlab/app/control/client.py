@@ -20,7 +20,7 @@ import numpy as np
 
 from gaitlab.app.control.channel import ControlView, Op, Reply
 from gaitlab.app.control.config import BackendInfo, ControlConfig
-from gaitlab.app.modes import Command
+from gaitlab.app.modes import Command, CommandMethods
 from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.backends.base import BackendStatus
 from gaitlab.core.params import GaitParams
@@ -56,44 +56,7 @@ class ControlLost(GaitlabError):
     """The control process died or stopped answering."""
 
 
-class _Commands:
-    """The runner commands, on top of :meth:`submit`."""
-
-    def submit(self, command: Command, arg: object = None) -> None:
-        raise NotImplementedError
-
-    def pause(self) -> None:
-        self.submit(Command.PAUSE)
-
-    def resume(self) -> None:
-        self.submit(Command.RESUME)
-
-    def reset(self) -> None:
-        self.submit(Command.RESET)
-
-    def hold(self) -> None:
-        self.submit(Command.HOLD)
-
-    def arm(self) -> None:
-        self.submit(Command.ARM)
-
-    def disarm(self) -> None:
-        self.submit(Command.DISARM)
-
-    def estop(self) -> None:
-        self.submit(Command.ESTOP)
-
-    def clear_estop(self) -> None:
-        self.submit(Command.CLEAR_ESTOP)
-
-    def reconnect(self, device: str | None = None) -> None:
-        self.submit(Command.RECONNECT, device)
-
-    def set_jog(self, offsets: np.ndarray | None) -> None:
-        self.submit(Command.SET_JOG, None if offsets is None else np.asarray(offsets, float))
-
-
-class LocalControl(_Commands):
+class LocalControl(CommandMethods):
     """A runner in this process, started in real time (``start=False`` leaves it to the caller)."""
 
     lost_reason: str | None = None
@@ -175,7 +138,7 @@ class LocalControl(_Commands):
             self.runner.backend.close()
 
 
-class ControlProcess(_Commands):
+class ControlProcess(CommandMethods):
     """The control loop in a process of its own (see :mod:`gaitlab.app.control.worker`).
 
     Args:
