@@ -237,3 +237,20 @@ def test_a_calibration_change_while_paused_moves_no_servo_end_to_end(make_emulat
         assert emulator.state is State.ARMED
     finally:
         control.close()
+
+
+def test_parameters_and_commands_sent_while_starting_arrive_in_order(a1_model):
+    """The page is built while the control process starts: what it sends meanwhile (the
+    robot's own standing height, then a reset) waits for the loop instead of blocking it."""
+    control = ControlProcess(ControlConfig("a1", GaitParams(), backend="kinematic"), a1_model)
+    control.start()
+    try:
+        lower = dataclasses.replace(GaitParams(), body_height=0.30, stride_length=0.05)
+        control.set_params(lower)  # returns at once: the loop is not running yet
+        control.reset()
+        assert control.params == lower
+        assert control.wait_ready(120)
+        wait_for(lambda: control.latest is not None and control.latest.params == lower)
+        assert control.latest.error is None
+    finally:
+        control.close()

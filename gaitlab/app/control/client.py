@@ -170,6 +170,7 @@ class ControlProcess(CommandMethods):
         self._view: ControlView | None = None
         self._ready = threading.Event()
         self._watch = threading.Event()
+        self._early: list[tuple[Op, object]] = []
         self._start_error: str | None = None
         self._stop = threading.Event()
         self._poller: threading.Thread | None = None
@@ -288,7 +289,14 @@ class ControlProcess(CommandMethods):
             self._ready.set()
             return
         _info, self.pid = value
-        self._ready.set()
+        with self._lock:
+            self._ready.set()
+            early, self._early = self._early, []
+        for op, arg in early:  # sent before the loop ran: in their order
+            try:
+                self._call(op, arg)
+            except GaitlabError as exc:
+                log.warning("%s before the start, refused: %s", op.value, exc)
         # The heartbeat: prompt even with a browser busy on the same cores (where allowed).
         raise_thread_priority(POLL_RT_PRIORITY, POLL_NICENESS)
         period = 1.0 / VIEW_RATE
@@ -307,8 +315,17 @@ class ControlProcess(CommandMethods):
     def _call(self, op: Op, arg: object, *, timeout: float = REPLY_TIMEOUT) -> Any:
         if self.lost_reason is not None:
             raise ControlLost(self.lost_reason)
-        if self._conn is not None and not self._ready.is_set() and not self.wait_ready():
-            raise ControlLost(f"the control process did not start within {START_TIMEOUT:.0f} s")
+        if self._conn is not None and not self._ready.is_set():
+            if op in (Op.SET_PARAMS, Op.COMMAND):
+                # The page is still being built while the control process starts: parameters
+                # and commands (the robot's own standing height, a reset) wait for it in
+                # order, instead of the page waiting (it answers at once, "starting").
+                with self._lock:
+                    if not self._ready.is_set():
+                        self._early.append((op, arg))
+                        return None
+            elif not self.wait_ready():
+                raise ControlLost(f"the control process did not start within {START_TIMEOUT:.0f} s")
         conn = self._conn
         if conn is None or not self._ready.is_set() or self._start_error is not None:
             raise ControlLost(self._start_error or "the control process is not running")
