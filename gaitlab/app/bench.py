@@ -259,7 +259,7 @@ def bench_ui(
 
 
 def bench_serial_under_ui_load(
-    model: RobotModel, *, pages: int = 5, nice_browser: bool = False
+    model: RobotModel, *, pages: int = 5, nice_browser: bool = False, c_firmware: bool = False
 ) -> dict[str, float | str]:
     """``serial_link_lost_under_ui_load``: link-lost events while ``pages`` headless browsers
     load the page one after another, with the serial backend (armed, trotting) on the firmware
@@ -267,10 +267,18 @@ def bench_serial_under_ui_load(
     from gaitlab.app.control import ControlConfig, ControlProcess
     from gaitlab.app.web import GaitlabApp
     from gaitlab.app.web.browser import headless_page
-    from gaitlab.serial.process import emulator_process
+    from gaitlab.serial.firmware_bench import FIRMWARE_HOST
+    from gaitlab.serial.process import device_process, emulator_process
 
+    if c_firmware and not FIRMWARE_HOST.is_file():
+        return {}  # `make -C firmware host` builds it
+    device_cm = (
+        device_process([str(FIRMWARE_HOST)], what="the C firmware")
+        if c_firmware
+        else emulator_process(model.name)
+    )
     try:
-        with emulator_process(model.name) as device:
+        with device_cm as device:
             config = ControlConfig(model.name, GaitParams(), "serial", device=device)
             control = ControlProcess(config, model)
             app = GaitlabApp(control.start(), port=0)
@@ -340,6 +348,13 @@ def run_bench(
         figures["serial_link_lost_under_ui_load_browser_niced"] = niced.get(
             "serial_link_lost_under_ui_load", -1
         )
+        # The same with the native C firmware as the device (if built): the Python emulator's
+        # own process, not the host, lost the link's timing in the measurements so far.
+        native = bench_serial_under_ui_load(model, pages=pages, c_firmware=True)
+        if native:
+            figures["serial_c_link_lost_under_ui_load"] = native.get(
+                "serial_link_lost_under_ui_load", -1
+            )
         niced = bench_ui(model, quick=quick, nice_browser=True)
         figures["control_overrun_pct_browser_niced"] = niced.get(
             "control_overrun_pct", float("nan")
