@@ -143,9 +143,13 @@ def test_a_foreign_origin_cannot_open_the_websocket_but_the_page_can(app):
 def test_the_robot_does_not_move_for_a_foreign_page(app):
     """The reproduction of issue 8: a foreign page sets the stride and presses Run."""
     before = app.params
-    uuid = app.panel.handles["stride_length"]._impl.uuid
-    with pytest.raises(websockets.exceptions.InvalidStatus), ws_connect(app, EVIL) as ws:
-        ws.send(viser_client.encode(viser_messages.GuiUpdateMessage(uuid, {"value": 0.1})))
+    browser = viser_client.Browser(app)  # the page's own widgets exist
+    try:
+        uuid = browser.panel.handles["stride_length"]._impl.uuid
+        with pytest.raises(websockets.exceptions.InvalidStatus), ws_connect(app, EVIL) as ws:
+            ws.send(viser_client.encode(viser_messages.GuiUpdateMessage(uuid, {"value": 0.1})))
+    finally:
+        browser.close()
     assert app.params == before
 
 
@@ -189,13 +193,16 @@ def test_a_port_in_use_is_an_error_not_a_silent_move(tmp_path):
 
 @pytest.mark.parametrize("bad", ["abc", [1, 2], {"x": 1}, None])
 def test_a_malformed_slider_value_changes_nothing_and_says_why(app, bad, caplog):
-    handle = app.panel.handles["stride_length"]
-    before_value, before_params = handle.value, app.params
-    with ws_connect(app, f"http://127.0.0.1:{app.port}") as ws:
-        ws.send(
+    browser = viser_client.Browser(app)  # a page with its own widgets sends the bad value
+    try:
+        handle = browser.panel.handles["stride_length"]
+        before_value, before_params = handle.value, app.params
+        browser.ws.send(
             viser_client.encode(viser_messages.GuiUpdateMessage(handle._impl.uuid, {"value": bad}))
         )
         assert wait_for(lambda: "malformed GuiUpdateMessage" in app.last_error)
+    finally:
+        browser.close()
     assert handle.value == before_value and app.params == before_params
     app.last_error = ""
     assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"

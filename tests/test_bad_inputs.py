@@ -10,6 +10,7 @@ counted or answered, and what follows still works. ``len(ROWS)`` is the figure r
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import stat
@@ -255,13 +256,12 @@ def test_a_malformed_widget_value_changes_nothing(app, value):
     from viser import _messages as viser_messages
 
     before = app.params
-    handle = app.panel.handles["beta"]
+    browser = viser_client.Browser(app)  # a page with its own widgets sends the bad value
+    handle = browser.panel.handles["beta"]
     shown = handle.value
-    with viser_client.connect(app.port, f"http://127.0.0.1:{app.port}") as ws:
-        ws.send(viser_client.encode(viser_client.CAMERA))
+    with contextlib.closing(browser):
+        ws = browser.ws
         deadline = time.monotonic() + 10
-        while not app.server.get_clients() and time.monotonic() < deadline:
-            time.sleep(0.02)
         app.last_error = ""
         ws.send(
             viser_client.encode(

@@ -76,6 +76,7 @@ def app(tmp_path_factory):
 @pytest.fixture(scope="module")
 def page(app):
     with headless_page(app, timeout=TIMEOUT_MS / 1000, accept_downloads=True) as page:
+        wait_for(lambda: app.panel is not None, what="the page's own parameter widgets")
         page.wait_for_selector(f'[id="{uid(app.panel.handles["stride_length"])}"]')
         yield page
 

@@ -61,6 +61,7 @@ def sizes(app) -> dict[str, int]:
         "broadcast_messages": len(websock._broadcast_buffer.message_from_id),
         "broadcast_cursors": len(websock._broadcast_buffer.generator_cursors),
         "followed": len(app._followed),
+        "panels": len(app.panels),
     }
 
 
@@ -82,6 +83,7 @@ def test_connection_churn_grows_nothing_and_logs_no_error(app, caplog):
     assert grown < visits, f"viser's broadcast buffer grew by {grown} in {visits} visits"
     assert after == first, f"{first} -> {after}"
     assert after["clients"] == after["broadcast_cursors"] == after["followed"] == 0
+    assert after["panels"] == 0  # each browser's own widgets left with it
     assert app.lock.holder is None
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
 

@@ -17,7 +17,13 @@ import viser_client
 
 from gaitlab.app.runner import RunMode, Runner
 from gaitlab.app.web import ControlLock, GaitlabApp
-from gaitlab.app.web.controls import CYCLE_FREQUENCY, GAIT_OPTIONS, TURN_OPTIONS, Typed
+from gaitlab.app.web.controls import (
+    CYCLE_FREQUENCY,
+    GAIT_OPTIONS,
+    TURN_OPTIONS,
+    ParamPanel,
+    Typed,
+)
 from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.core.metrics import commanded_velocity
 from gaitlab.core.params import PARAM_SPECS, SPEC_BY_NAME, GaitParams
@@ -33,7 +39,9 @@ def shared_app(tmp_path_factory):
     runner = Runner(GaitGenerator(model), KinematicBackend(model))
     library = PresetLibrary(user_dir=tmp_path_factory.mktemp("presets"))
     app = GaitlabApp(runner, port=0, presets=library)
+    browser = viser_client.Browser(app)  # the parameter widgets are each browser's own
     yield app
+    browser.close()
     app.close()
 
 
@@ -287,7 +295,7 @@ def test_stop_wins_and_teleop_drives_the_same_parameters(app):
 
 
 def test_a_failing_callback_is_caught_and_shown(app, monkeypatch):
-    monkeypatch.setattr(app.panel, "changes_for", lambda *_: 1 / 0)  # a bug in a callback
+    monkeypatch.setattr(ParamPanel, "changes_for", lambda *_: 1 / 0)  # a bug in a callback
     edit(app, "beta", 2.5)
     assert "ZeroDivisionError" in app.last_error
     assert app.control.running
@@ -392,3 +400,30 @@ def test_hardware_panel_arms_and_any_browser_can_e_stop():
             app.close()
     finally:
         emulator.stop()
+
+
+def test_a_browser_without_control_sees_disabled_widgets_and_the_holders_values(app):
+    """Each browser has its own parameter widgets: the holder's are live, the others' are
+    disabled (no slider that moves and snaps back) and show the holder's values."""
+    watcher = viser_client.Browser(app)
+    try:
+        holder = min(app.panels)
+        assert app.take_control(holder)
+        mine, theirs = app.panels[holder], watcher.panel
+        assert not mine.handles["stride_length"].disabled
+        assert wait_for(lambda: theirs.handles["stride_length"].disabled)
+        assert theirs.boxes["stride_length"].disabled
+        before = app.params
+        edit(app, "stride_length", 0.09, client_id=watcher.client_id)  # refused: read-only
+        assert app.params == before and "read-only" in app.last_error
+        edit(app, "stride_length", 0.07, client_id=holder)
+        assert app.params.stride_length == 0.07
+        for panel in (mine, theirs):  # the holder's change, shown to everyone
+            assert panel.handles["stride_length"].value == pytest.approx(0.07)
+            assert panel.boxes["stride_length"].value == "0.07"
+        app.lock.release(holder)  # control free: everyone may edit again
+        assert wait_for(lambda: not theirs.handles["stride_length"].disabled)
+    finally:
+        watcher.close()
+    # Its widgets leave with it (viser calls the disconnect hook once the socket is closed).
+    assert wait_for(lambda: watcher.client_id not in app.panels, timeout=30.0)

@@ -49,3 +49,43 @@ def decode(data: bytes) -> list[dict]:
         data[16 : 16 + compressed_size], max_output_size=inner_size
     )
     return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+class Browser:
+    """A connected "browser" (camera sent, so viser counts it) whose messages are read and
+    dropped in a thread, as a page would; ``client_id`` is the app's id for it."""
+
+    def __init__(self, app, *, timeout: float = 20.0) -> None:
+        import threading
+        import time
+
+        before = set(app.panels)
+        self.ws = connect(app.port, f"http://127.0.0.1:{app.port}")
+        self.ws.send(encode(CAMERA))
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + timeout
+        while True:
+            new = set(app.panels) - before
+            if new:
+                self.client_id = max(new)
+                self.panel = app.panels[self.client_id]
+                return
+            if time.monotonic() > deadline:
+                raise AssertionError("the app did not see the browser connect")
+            time.sleep(0.01)
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except Exception:  # closed
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self.ws.close()
+        self._reader.join(timeout=2.0)

@@ -130,6 +130,10 @@ class GaitlabApp(PresetTab):
         self.last_error: str = ""
         self._followed: dict[int, int] = {}
         self._control_buttons: dict[int, Any] = {}
+        self.panels: dict[int, ParamPanel] = {}
+        """Each connected browser's parameter widgets, by client id."""
+        self._panels_lock = threading.Lock()
+        self._build_lock = threading.Lock()
         self._last_mode: Any = None
         self._last_gait = self._params.gait
         self._measured_period: float | None = None
@@ -195,11 +199,12 @@ class GaitlabApp(PresetTab):
             self._estop_btn.on_click(self._on_estop)
             self._hw_md = gui.add_markdown("hardware: connecting…")
         tabs = gui.add_tab_group()
-        with tabs.add_tab("Gait"):
+        self._gait_tab = tabs.add_tab("Gait")
+        with self._gait_tab:
             self._cycle_md = gui.add_markdown("")
             self._param_md = gui.add_markdown(self._ranges_text())
             self._refusal_md = gui.add_markdown("")
-            self.panel = ParamPanel(gui, self._params, self._on_widget, ranges=self._slider_ranges)
+            # The parameter widgets are each browser's own (see _on_connect).
         with tabs.add_tab("Drive"):
             with gui.add_folder("Run"):
                 # Run / Pause is the status line's button (one button, its label the action).
@@ -286,6 +291,21 @@ class GaitlabApp(PresetTab):
             button = client.gui.add_button(self._control_label(client.client_id))
             button.on_click(lambda e: self._toggle_control(e.client))
         self._control_buttons[client.client_id] = button
+        # This browser's own parameter widgets, inside the shared Gait tab: disabled while
+        # another browser holds control, and always showing the values in force.
+        with self._build_lock, self._gait_tab:  # one `with tab` at a time (viser's rule)
+            panel = ParamPanel(
+                client.gui, self._params, self._on_widget, ranges=self._slider_ranges
+            )
+        with self._panels_lock:
+            self.panels[client.client_id] = panel
+        if client.client_id not in self.server.get_clients():
+            # It left while its widgets were being built (its disconnect hook already ran).
+            with self._panels_lock:
+                self.panels.pop(client.client_id, None)
+            return
+        panel.show(self._params)
+        panel.set_enabled(self.lock.holder in (None, client.client_id))
 
     def _control_label(self, client_id: int) -> str:
         holder = self.lock.holder
@@ -305,6 +325,8 @@ class GaitlabApp(PresetTab):
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         self._followed.pop(client.client_id, None)
         self._control_buttons.pop(client.client_id, None)
+        with self._panels_lock:
+            self.panels.pop(client.client_id, None)
         if self.lock.drop(client.client_id):
             log.info("controlling browser #%s left: stopping the robot in place", client.client_id)
             self.control.pause()
@@ -328,6 +350,8 @@ class GaitlabApp(PresetTab):
         )
         for client_id, button in list(self._control_buttons.items()):
             button.label = self._control_label(client_id)
+        for client_id, _ in self._panel_items():
+            self._on_panel(client_id, lambda p, c=client_id: p.set_enabled(holder in (None, c)))
 
     def _may_control(self, client: viser.ClientHandle | None) -> bool:
         """True if ``client`` holds control, taking it when it is free."""
@@ -359,6 +383,34 @@ class GaitlabApp(PresetTab):
         self._require_control(client_id)
         return self._set_params(lambda p: p.replace(**changes))
 
+    @property
+    def panel(self) -> ParamPanel | None:
+        """The parameter widgets of the first browser still connected (None without one)."""
+        items = self._panel_items()
+        return items[0][1] if items else None
+
+    def _panel_items(self) -> list[tuple[int, ParamPanel]]:
+        with self._panels_lock:
+            return sorted(self.panels.items())
+
+    def _show_params(self, params: GaitParams) -> None:
+        """Every browser's widgets show ``params`` (the holder's change is seen by all)."""
+        for client_id, _ in self._panel_items():
+            self._on_panel(client_id, lambda p: p.show(params))
+
+    def _on_panel(self, client_id: int, action: Callable[[ParamPanel], None]) -> None:
+        """Apply ``action`` to a browser's widgets; a browser that has just left (viser
+        removed its widgets before our disconnect hook ran) is forgotten."""
+        with self._panels_lock:
+            panel = self.panels.get(client_id)
+        if panel is None:
+            return
+        try:
+            action(panel)
+        except RuntimeError:  # "Cannot assign to ... on a removed GuiSliderHandle"
+            with self._panels_lock:
+                self.panels.pop(client_id, None)
+
     def take_control(self, client_id: int | None) -> bool:
         """Whether ``client_id`` holds control now (taken if it was free)."""
         return client_id is not None and self.lock.take(client_id)
@@ -376,7 +428,7 @@ class GaitlabApp(PresetTab):
         if new.gait != old.gait or new.phase_offsets != old.phase_offsets:
             latest = self.control.latest
             self.plots.clear(latest.t if latest is not None else 0.0)  # one gait per plot
-        self.panel.show(new)
+        self._show_params(new)
         self.scene.set_preview(preview_cycle(self.model, new))
         self._update_cycle_text()
         return new
@@ -384,9 +436,9 @@ class GaitlabApp(PresetTab):
     @guarded
     def _on_widget(self, name: str, value: Any, client_id: int | None) -> None:
         try:
-            self.change_params(client_id, **self.panel.changes_for(name, value, self._params))
+            self.change_params(client_id, **ParamPanel.changes_for(name, value, self._params))
         except (GaitlabError, ValueError) as exc:
-            self.panel.show(self._params)  # the widget goes back to the value in force
+            self._show_params(self._params)  # the widget goes back to the value in force
             self._show_error(f"Refused, nothing changed: {exc}", client_id, where=self._refusal_md)
             return
         self._refusal_md.content = ""

@@ -219,7 +219,14 @@ class ParamPanel:
 
     # -- widget values -> parameter changes ---------------------------------------------------
 
-    def changes_for(self, name: str, value: Any, params: GaitParams) -> dict[str, Any]:
+    def set_enabled(self, enabled: bool) -> None:
+        """Enable every widget (the browser may edit) or disable them (it watches)."""
+        for handle in (*self.handles.values(), *self.boxes.values()):
+            if handle.disabled == enabled:
+                handle.disabled = not enabled
+
+    @staticmethod
+    def changes_for(name: str, value: Any, params: GaitParams) -> dict[str, Any]:
         """A widget value -> SI parameter changes on top of ``params``.
 
         Raises:
