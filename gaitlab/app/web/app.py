@@ -297,15 +297,14 @@ class GaitlabApp(PresetTab):
             panel = ParamPanel(
                 client.gui, self._params, self._on_widget, ranges=self._slider_ranges
             )
-        with self._panels_lock:
+        panel.show(self._params)
+        with self._panels_lock:  # the lock changes apply under it too: no stale enabled state
             self.panels[client.client_id] = panel
+            panel.set_enabled(self.lock.holder in (None, client.client_id))
         if client.client_id not in self.server.get_clients():
             # It left while its widgets were being built (its disconnect hook already ran).
             with self._panels_lock:
                 self.panels.pop(client.client_id, None)
-            return
-        panel.show(self._params)
-        panel.set_enabled(self.lock.holder in (None, client.client_id))
 
     def _control_label(self, client_id: int) -> str:
         holder = self.lock.holder
@@ -350,8 +349,12 @@ class GaitlabApp(PresetTab):
         )
         for client_id, button in list(self._control_buttons.items()):
             button.label = self._control_label(client_id)
-        for client_id, _ in self._panel_items():
-            self._on_panel(client_id, lambda p, c=client_id: p.set_enabled(holder in (None, c)))
+        with self._panels_lock:  # see _on_connect
+            for client_id, panel in list(self.panels.items()):
+                try:
+                    panel.set_enabled(holder in (None, client_id))
+                except RuntimeError:  # its browser has just left
+                    self.panels.pop(client_id, None)
 
     def _may_control(self, client: viser.ClientHandle | None) -> bool:
         """True if ``client`` holds control, taking it when it is free."""
