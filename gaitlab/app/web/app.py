@@ -349,12 +349,9 @@ class GaitlabApp(PresetTab):
         )
         for client_id, button in list(self._control_buttons.items()):
             button.label = self._control_label(client_id)
-        with self._panels_lock:  # see _on_connect
-            for client_id, panel in list(self.panels.items()):
-                try:
-                    panel.set_enabled(holder in (None, client_id))
-                except RuntimeError:  # its browser has just left
-                    self.panels.pop(client_id, None)
+        self._for_each_panel(
+            lambda client_id, panel: panel.set_enabled(holder in (None, client_id))
+        )
 
     def _may_control(self, client: viser.ClientHandle | None) -> bool:
         """True if ``client`` holds control, taking it when it is free."""
@@ -398,21 +395,18 @@ class GaitlabApp(PresetTab):
 
     def _show_params(self, params: GaitParams) -> None:
         """Every browser's widgets show ``params`` (the holder's change is seen by all)."""
-        for client_id, _ in self._panel_items():
-            self._on_panel(client_id, lambda p: p.show(params))
+        self._for_each_panel(lambda _client_id, panel: panel.show(params))
 
-    def _on_panel(self, client_id: int, action: Callable[[ParamPanel], None]) -> None:
-        """Apply ``action`` to a browser's widgets; a browser that has just left (viser
-        removed its widgets before our disconnect hook ran) is forgotten."""
+    def _for_each_panel(self, action: Callable[[int, ParamPanel], None]) -> None:
+        """Apply ``action`` to every browser's widgets, under the lock that _on_connect takes
+        (so a browser that connects meanwhile gets the same state); a browser that has just
+        left (viser removed its widgets before our disconnect hook ran) is forgotten."""
         with self._panels_lock:
-            panel = self.panels.get(client_id)
-        if panel is None:
-            return
-        try:
-            action(panel)
-        except RuntimeError:  # "Cannot assign to ... on a removed GuiSliderHandle"
-            with self._panels_lock:
-                self.panels.pop(client_id, None)
+            for client_id, panel in list(self.panels.items()):
+                try:
+                    action(client_id, panel)
+                except RuntimeError:  # "Cannot assign to ... on a removed GuiSliderHandle"
+                    self.panels.pop(client_id, None)
 
     def take_control(self, client_id: int | None) -> bool:
         """Whether ``client_id`` holds control now (taken if it was free)."""
