@@ -4,14 +4,22 @@ Used by the control loop (:mod:`gaitlab.app.runner`) and the emulated firmware's
 (:mod:`gaitlab.serial.emulator`): both sleep most of each period, so a modest real-time
 priority cannot starve the machine, and both must keep their timing next to a browser rendering
 on the same cores. ``GAITLAB_RT=0`` turns SCHED_FIFO off.
+
+:func:`freeze_heap` keeps Python's cyclic garbage collector from stalling those loops: a full
+collection walks every object alive and holds the interpreter meanwhile (127 ms measured in
+the control process, with numba, PyBullet and the robot model loaded: long enough to lose a
+serial link whose watchdog is 100 ms).
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import threading
+import time
 
-__all__ = ["raise_thread_priority"]
+__all__ = ["GcPauses", "freeze_heap", "raise_thread_priority"]
 
 
 def raise_thread_priority(rt_priority: int, niceness: int) -> str:
@@ -30,3 +38,41 @@ def raise_thread_priority(rt_priority: int, niceness: int) -> str:
         except OSError:
             pass
     return "none"
+
+
+def freeze_heap() -> None:
+    """Collect once, then move every object alive into the collector's permanent generation
+    (:func:`gc.freeze`): later collections walk only what was allocated since, so a full one
+    takes well under a millisecond instead of a hundred. Call it once a process has built what
+    it keeps (modules, model, backend), before its real-time work starts; objects frozen are
+    never freed, so this is for long-lived processes, not for libraries."""
+    gc.collect()
+    gc.freeze()
+
+
+class GcPauses:
+    """The longest pause [s] of Python's cyclic garbage collector in this process since
+    :meth:`install` (a gc callback; cheap: two clock reads per collection)."""
+
+    def __init__(self) -> None:
+        self.longest = 0.0
+        self._started = 0.0
+
+    def install(self) -> GcPauses:
+        gc.callbacks.append(self._callback)
+        return self
+
+    def uninstall(self) -> None:
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._callback)
+
+    @staticmethod
+    def frozen() -> int:
+        """Objects in the permanent generation (:func:`freeze_heap`)."""
+        return gc.get_freeze_count()
+
+    def _callback(self, phase: str, _info: dict[str, int]) -> None:
+        if phase == "start":
+            self._started = time.perf_counter()
+        else:
+            self.longest = max(self.longest, time.perf_counter() - self._started)

@@ -84,6 +84,16 @@ def test_parameters_commands_and_refusals_cross_the_boundary(kinematic):
         kinematic.submit("pause")
 
 
+def test_the_control_process_froze_its_heap_and_reports_its_gc_pauses(kinematic):
+    """A full garbage collection of the control process's heap (numba, the model, the
+    backend) held every thread there for ~130 ms, long enough to lose a serial link: the heap
+    is frozen once built, and the longest pause since is reported."""
+    wait_for(lambda: kinematic.view is not None, what="a view")
+    view = kinematic.view
+    assert view.gc_frozen > 10_000  # the modules and the model, out of the collector's reach
+    assert 0.0 <= view.gc_pause_max < 60.0
+
+
 def test_a_silent_ui_pauses_the_gait_and_says_why(kinematic):
     wait_for(lambda: kinematic.latest is not None and kinematic.latest.mode is RunMode.RUNNING)
     wait_for(lambda: kinematic.view.ui_watchdog_trips == 0, what="a view after WATCH")

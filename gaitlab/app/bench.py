@@ -12,6 +12,7 @@ from collections.abc import Callable
 
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError
+from gaitlab.realtime import freeze_heap
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.model import RobotModel
 
@@ -213,6 +214,7 @@ def bench_ui(
     try:
         if not control.wait_ready(120):
             raise GaitlabError("the control process did not start")
+        freeze_heap()  # as `gaitlab serve` does
         control.watch()
         with headless_page(app):
             if nice_browser:
@@ -249,6 +251,7 @@ def bench_ui(
                 "control_jitter_us_p99": round(1e6 * max(jitter), 1),
                 "control_rate_hz": round(snap.tick_rate, 1),
                 "ui_watchdog_trips": view.ui_watchdog_trips if view is not None else -1,
+                "control_gc_pause_ms_max": round(1e3 * view.gc_pause_max, 2) if view else -1,
                 "ui_seconds_timed": seconds,
             }
     except GaitlabError as exc:
@@ -285,6 +288,7 @@ def bench_serial_under_ui_load(
             try:
                 if not control.wait_ready(120):
                     raise GaitlabError("the control process did not start")
+                freeze_heap()
                 control.watch()
                 deadline = time.monotonic() + 20.0
                 while not control.status.link_ok and time.monotonic() < deadline:

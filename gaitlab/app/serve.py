@@ -17,6 +17,7 @@ import threading
 from gaitlab.app.control.config import BACKEND_KINDS, ControlConfig
 from gaitlab.app.web.access import TOKEN_ENV, is_loopback_host
 from gaitlab.errors import GaitlabError
+from gaitlab.realtime import freeze_heap
 
 __all__ = ["add_serve_arguments", "run_serve"]
 
@@ -129,7 +130,8 @@ def run_serve(args: argparse.Namespace) -> int:
             app.close()
             print("gaitlab: stopped", flush=True)
             return 130
-        control.watch()  # the page is built: from now on a silent UI stops the robot
+        freeze_heap()  # the page is built: no full garbage collection may silence the UI now
+        control.watch()  # from now on a silent UI stops the robot
     except BaseException:
         app.close()
         raise

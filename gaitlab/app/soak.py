@@ -20,6 +20,7 @@ import time
 from typing import Any
 
 from gaitlab.errors import GaitlabError
+from gaitlab.realtime import freeze_heap
 
 __all__ = ["run_soak"]
 
@@ -67,6 +68,7 @@ def run_soak(
         try:
             if not control.wait_ready(120):
                 raise GaitlabError("the control process did not start")
+            freeze_heap()  # as `gaitlab serve` does
             control.watch()
             return _soak(app, minutes=minutes, reload_every=reload_every)
         finally:

@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from gaitlab.backends.base import BackendError
+from gaitlab.realtime import freeze_heap
 from gaitlab.serial.emulator import FirmwareEmulator
 
 __all__ = ["device_process", "emulator_process", "run_until_signalled"]
@@ -47,6 +48,7 @@ def run_until_signalled(emulator: FirmwareEmulator, *, banner: str = "") -> dict
     done = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
+        freeze_heap()  # a full collection of this heap stalled the firmware loop for ~110 ms
         with _stdout_to_stderr():  # PyBullet prints to the C-level stdout: keep line 1 ours
             emulator.start()
         print(emulator.device, flush=True)

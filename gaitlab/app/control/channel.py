@@ -63,6 +63,11 @@ class ControlView:
     """Times the control process stopped the robot because the UI went silent."""
     ui_lost: str
     """Why the control process last stopped the robot for the UI ("" if never)."""
+    gc_pause_max: float = 0.0
+    """Longest pause [s] of the garbage collector in the control process since the loop
+    started: it holds every thread there, the loop and the serial link's included."""
+    gc_frozen: int = 0
+    """Objects the control process froze out of the collector's reach once built."""
 
 
 class WatchdogAction(enum.Enum):

@@ -27,7 +27,7 @@ from gaitlab.app.control.channel import ControlView, Op, Reply, UiWatchdog, Watc
 from gaitlab.app.control.config import BackendInfo, ControlConfig, build_runner, calibration_path
 from gaitlab.app.modes import Command
 from gaitlab.errors import GaitlabError
-from gaitlab.realtime import raise_thread_priority
+from gaitlab.realtime import GcPauses, freeze_heap, raise_thread_priority
 
 __all__ = ["SAFE_WAIT", "control_main"]
 
@@ -55,6 +55,7 @@ class _Control:
             raise GaitlabError("internal: the backend is not the kind the UI expects")
         self.ui_lost = ""
         self.trips = 0
+        self.gc = GcPauses()
 
     def dispatch(self, op: Op, arg: object) -> object:
         """One request -> its reply value (exhaustive over :class:`Op`)."""
@@ -69,6 +70,8 @@ class _Control:
                 param_latency=runner.last_param_latency,
                 ui_watchdog_trips=self.trips,
                 ui_lost=self.ui_lost,
+                gc_pause_max=self.gc.longest,
+                gc_frozen=self.gc.frozen(),
             )
         if op is Op.HISTORY:
             return runner.history()
@@ -139,6 +142,8 @@ def control_main(
         conn.send((Reply.ERROR, (type(exc).__name__, str(exc))))
         conn.close()
         return
+    freeze_heap()  # a full collection of this heap stalled every thread here for ~130 ms
+    control.gc.install()
     control.runner.start()
     conn.send((Reply.OK, (control.info, os.getpid())))
     watchdog = UiWatchdog(time.monotonic(), hang_timeout=hang_timeout, exit_timeout=exit_timeout)
