@@ -7,6 +7,7 @@ test starts from the same parameters with control free (the ``fresh`` fixture).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from types import SimpleNamespace
@@ -427,3 +428,61 @@ def test_a_browser_without_control_sees_disabled_widgets_and_the_holders_values(
         watcher.close()
     # Its widgets leave with it (viser calls the disconnect hook once the socket is closed).
     assert wait_for(lambda: watcher.client_id not in app.panels, timeout=30.0)
+
+
+def test_the_drive_tab_is_each_browsers_own_too(app):
+    """Reset, the simulation speed and the teleop pad: disabled for a browser without control
+    (a forged change is refused and snaps back), the holder's values shown to all; the camera
+    checkbox is each browser's own view and never disabled."""
+    driver, watcher = viser_client.Browser(app), viser_client.Browser(app)
+    try:
+        assert app.take_control(driver.client_id)
+        mine, theirs = driver.drive, watcher.drive
+        controls = ("reset", "stride", "speed")
+        assert wait_for(lambda: all(getattr(theirs, n).disabled for n in controls))
+        assert not any(getattr(mine, n).disabled for n in controls)
+        # viser cannot disable a button group: the pad is hidden, with a line saying why
+        assert not (theirs.move.visible or theirs.turn.visible) and theirs.pad_note.visible
+        assert mine.move.visible and mine.turn.visible and not mine.pad_note.visible
+        assert not theirs.follow.disabled
+        watcher.send_update(theirs.speed, 1.7)  # a forged edit of its disabled slider
+        assert wait_for(lambda: "read-only" in app.last_error)
+        assert wait_for(lambda: theirs.speed.value == 1.0)  # back to the value in force
+        assert app.control.speed == 1.0
+        driver.send_update(mine.speed, 1.5)
+        assert wait_for(lambda: app.control.speed == 1.5)
+        assert wait_for(lambda: theirs.speed.value == 1.5)  # the holder's value, for all
+        driver.send_update(mine.stride, 0.04)
+        assert wait_for(lambda: theirs.stride.value == 0.04)
+        app.teleop(driver.client_id, direction_deg=0.0, turn=0)
+        assert app.params.stride_length == 0.04  # the teleop pad walks at the holder's stride
+        app.lock.release(driver.client_id)
+        assert wait_for(lambda: not any(getattr(theirs, n).disabled for n in controls))
+        assert theirs.move.visible and not theirs.pad_note.visible
+    finally:
+        app.control.set_speed(1.0)
+        driver.close()
+        watcher.close()
+    assert wait_for(lambda: watcher.client_id not in app.drives, timeout=30.0)
+
+
+def test_a_browser_that_unticks_camera_follow_keeps_its_own_camera(app):
+    holder = min(app.panels)
+    watcher = viser_client.Browser(app)
+    try:
+        clients = app.server.get_clients()
+        app.drives[holder].follow.value = False
+        wait_for(lambda: app.control.latest is not None)
+        snap = app.control.latest
+        far = dataclasses.replace(
+            snap, state=dataclasses.replace(snap.state, base_position=(5.0, -3.0, 0.3))
+        )
+        app.pause_rendering()
+        before = np.array(clients[holder].camera.look_at, dtype=float)
+        app._follow_camera(far)
+        assert np.allclose(clients[watcher.client_id].camera.look_at[:2], (5.0, -3.0))
+        assert np.allclose(clients[holder].camera.look_at, before)  # its own view, untouched
+    finally:
+        app.drives[holder].follow.value = True
+        app.resume_rendering()
+        watcher.close()

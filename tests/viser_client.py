@@ -71,10 +71,16 @@ class Browser:
             if new:
                 self.client_id = max(new)
                 self.panel = app.panels[self.client_id]
+                self.drive = app.drives[self.client_id]
                 return
             if time.monotonic() > deadline:
                 raise AssertionError("the app did not see the browser connect")
             time.sleep(0.01)
+
+    def send_update(self, handle, value) -> None:
+        """What the page sends when the user moves ``handle`` (one of its own widgets) to
+        ``value``."""
+        self.ws.send(encode(viser_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})))
 
     def _drain(self) -> None:
         while not self._stop.is_set():

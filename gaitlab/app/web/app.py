@@ -22,6 +22,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, assert_never
 
 import numpy as np
@@ -35,6 +36,7 @@ from gaitlab.app.web.access import AccessPolicy
 from gaitlab.app.web.calibration_panel import CalibrationPanel
 from gaitlab.app.web.callbacks import guarded
 from gaitlab.app.web.controls import ParamPanel
+from gaitlab.app.web.drive_panel import TELEOP_MOVES, TELEOP_TURNS, DrivePanel
 from gaitlab.app.web.lock import ControlLock
 from gaitlab.app.web.plots import LegPlots
 from gaitlab.app.web.preset_tab import PresetTab
@@ -65,15 +67,6 @@ RENDER_RATE = 30.0
 """Scene updates per second."""
 STATUS_EVERY = 6
 """Status text and plots are refreshed every this many rendered frames (5 Hz)."""
-TELEOP_MOVES: dict[str, float] = {
-    "◀ left": 90.0,
-    "▲ forward": 0.0,
-    "▼ back": 180.0,
-    "▶ right": -90.0,
-}
-"""Teleop pad: button -> direction of travel [deg]."""
-TELEOP_TURNS: dict[str, int] = {"⟲ turn left": 1, "⟳ turn right": -1}
-"""Teleop pad: button -> turn direction d."""
 CAMERA_POSITION = (0.6, -0.8, 0.5)
 """Initial camera position [m], world frame: front-right of the robot, above."""
 CAMERA_LOOK_AT = (0.0, 0.0, 0.15)
@@ -81,6 +74,19 @@ NEW_CLIENT_VIEW_FRAMES = 20
 """Rendered frames during which a new browser's camera is put on the default view."""
 CAMERA_REFRESH_FRAMES = 15
 """A following camera is sent again every this many frames, even if it seems in place."""
+
+
+@dataclass(frozen=True)
+class BrowserWidgets:
+    """One browser's own widgets (viser's per-client GUI, inside the shared tabs)."""
+
+    params: ParamPanel
+    drive: DrivePanel
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Enabled for the browser that may drive, disabled for one that watches."""
+        self.params.set_enabled(enabled)
+        self.drive.set_enabled(enabled)
 
 
 class GaitlabApp(PresetTab):
@@ -130,9 +136,11 @@ class GaitlabApp(PresetTab):
         self.last_error: str = ""
         self._followed: dict[int, int] = {}
         self._control_buttons: dict[int, Any] = {}
-        self.panels: dict[int, ParamPanel] = {}
-        """Each connected browser's parameter widgets, by client id."""
+        self._browsers: dict[int, BrowserWidgets] = {}
+        """Each connected browser's own widgets, by client id."""
         self._panels_lock = threading.Lock()
+        self._teleop_stride = self._params.stride_length
+        """The teleop stride [m] the holder last set (every browser's slider shows it)."""
         self._build_lock = threading.Lock()
         self._last_mode: Any = None
         self._last_gait = self._params.gait
@@ -205,33 +213,14 @@ class GaitlabApp(PresetTab):
             self._param_md = gui.add_markdown(self._ranges_text())
             self._refusal_md = gui.add_markdown("")
             # The parameter widgets are each browser's own (see _on_connect).
-        with tabs.add_tab("Drive"):
-            with gui.add_folder("Run"):
-                # Run / Pause is the status line's button (one button, its label the action).
-                self._reset_btn = gui.add_button("Reset", icon=viser.Icon.REFRESH)
-                self._reset_btn.on_click(lambda e: self._reset(e))
-                self._follow = gui.add_checkbox("Camera follows the robot", initial_value=True)
-                if backend.teleports:
-                    self._speed = gui.add_slider(
-                        "Simulation speed [x]", min=0.1, max=2.0, step=0.05, initial_value=1.0
-                    )
-                    self._speed.on_update(self._on_speed)
-            with gui.add_folder("Teleop"):
-                self._stop_btn = gui.add_button(
-                    "■ STOP", color="red", hint="Stops the robot in place; works for everyone"
-                )
-                self._stop_btn.on_click(self._on_stop)
-                self._move = gui.add_button_group("Move", tuple(TELEOP_MOVES))
-                self._move.on_click(self._on_move)
-                self._turn = gui.add_button_group("Turn", tuple(TELEOP_TURNS))
-                self._turn.on_click(self._on_turn)
-                self._teleop_stride = gui.add_slider(
-                    "Teleop stride [m]",
-                    min=0.0,
-                    max=0.12,
-                    step=0.005,
-                    initial_value=self._params.stride_length,
-                )
+        self._drive_tab = tabs.add_tab("Drive")
+        with self._drive_tab:
+            # Shared: it works for everyone, always. Run / Pause is the status line's button;
+            # Reset, the speed and the teleop pad are each browser's own (see _on_connect).
+            self._stop_btn = gui.add_button(
+                "■ STOP", color="red", hint="Stops the robot in place; works for everyone"
+            )
+            self._stop_btn.on_click(self._on_stop)
         if backend.needs_arming:
             with tabs.add_tab("Hardware"):
                 self._build_hardware_tab(gui)
@@ -291,20 +280,33 @@ class GaitlabApp(PresetTab):
             button = client.gui.add_button(self._control_label(client.client_id))
             button.on_click(lambda e: self._toggle_control(e.client))
         self._control_buttons[client.client_id] = button
-        # This browser's own parameter widgets, inside the shared Gait tab: disabled while
-        # another browser holds control, and always showing the values in force.
-        with self._build_lock, self._gait_tab:  # one `with tab` at a time (viser's rule)
-            panel = ParamPanel(
-                client.gui, self._params, self._on_widget, ranges=self._slider_ranges
-            )
+        # This browser's own widgets, inside the shared tabs: disabled while another browser
+        # holds control, and always showing the values in force.
+        with self._build_lock:  # one `with tab` at a time (viser's rule)
+            with self._gait_tab:
+                panel = ParamPanel(
+                    client.gui, self._params, self._on_widget, ranges=self._slider_ranges
+                )
+            with self._drive_tab:
+                drive = DrivePanel(
+                    client.gui,
+                    stride=self._teleop_stride,
+                    speed=self.control.speed if self.control.info.teleports else None,
+                    on_reset=self._reset,
+                    on_speed=self._on_speed,
+                    on_move=self._on_move,
+                    on_turn=self._on_turn,
+                    on_stride=self._on_stride,
+                )
+        widgets = BrowserWidgets(panel, drive)
         panel.show(self._params)
         with self._panels_lock:  # the lock changes apply under it too: no stale enabled state
-            self.panels[client.client_id] = panel
-            panel.set_enabled(self.lock.holder in (None, client.client_id))
+            self._browsers[client.client_id] = widgets
+            widgets.set_enabled(self.lock.holder in (None, client.client_id))
         if client.client_id not in self.server.get_clients():
             # It left while its widgets were being built (its disconnect hook already ran).
             with self._panels_lock:
-                self.panels.pop(client.client_id, None)
+                self._browsers.pop(client.client_id, None)
 
     def _control_label(self, client_id: int) -> str:
         holder = self.lock.holder
@@ -325,7 +327,7 @@ class GaitlabApp(PresetTab):
         self._followed.pop(client.client_id, None)
         self._control_buttons.pop(client.client_id, None)
         with self._panels_lock:
-            self.panels.pop(client.client_id, None)
+            self._browsers.pop(client.client_id, None)
         if self.lock.drop(client.client_id):
             log.info("controlling browser #%s left: stopping the robot in place", client.client_id)
             self.control.pause()
@@ -349,8 +351,8 @@ class GaitlabApp(PresetTab):
         )
         for client_id, button in list(self._control_buttons.items()):
             button.label = self._control_label(client_id)
-        self._for_each_panel(
-            lambda client_id, panel: panel.set_enabled(holder in (None, client_id))
+        self._for_each_browser(
+            lambda client_id, widgets: widgets.set_enabled(holder in (None, client_id))
         )
 
     def _may_control(self, client: viser.ClientHandle | None) -> bool:
@@ -359,6 +361,7 @@ class GaitlabApp(PresetTab):
             return False
         if self.lock.take(client.client_id):
             return True
+        self.last_error = f"read-only: browser #{self.lock.holder} holds control"
         client.add_notification(
             "Read-only",
             f"Browser #{self.lock.holder} holds control.",
@@ -384,29 +387,37 @@ class GaitlabApp(PresetTab):
         return self._set_params(lambda p: p.replace(**changes))
 
     @property
+    def panels(self) -> dict[int, ParamPanel]:
+        """Each connected browser's parameter widgets, by client id (a copy)."""
+        with self._panels_lock:
+            return {client_id: w.params for client_id, w in self._browsers.items()}
+
+    @property
+    def drives(self) -> dict[int, DrivePanel]:
+        """Each connected browser's Drive tab widgets, by client id (a copy)."""
+        with self._panels_lock:
+            return {client_id: w.drive for client_id, w in self._browsers.items()}
+
+    @property
     def panel(self) -> ParamPanel | None:
         """The parameter widgets of the first browser still connected (None without one)."""
-        items = self._panel_items()
-        return items[0][1] if items else None
-
-    def _panel_items(self) -> list[tuple[int, ParamPanel]]:
-        with self._panels_lock:
-            return sorted(self.panels.items())
+        panels = self.panels
+        return panels[min(panels)] if panels else None
 
     def _show_params(self, params: GaitParams) -> None:
         """Every browser's widgets show ``params`` (the holder's change is seen by all)."""
-        self._for_each_panel(lambda _client_id, panel: panel.show(params))
+        self._for_each_browser(lambda _client_id, widgets: widgets.params.show(params))
 
-    def _for_each_panel(self, action: Callable[[int, ParamPanel], None]) -> None:
+    def _for_each_browser(self, action: Callable[[int, BrowserWidgets], None]) -> None:
         """Apply ``action`` to every browser's widgets, under the lock that _on_connect takes
         (so a browser that connects meanwhile gets the same state); a browser that has just
         left (viser removed its widgets before our disconnect hook ran) is forgotten."""
         with self._panels_lock:
-            for client_id, panel in list(self.panels.items()):
+            for client_id, widgets in list(self._browsers.items()):
                 try:
-                    action(client_id, panel)
+                    action(client_id, widgets)
                 except RuntimeError:  # "Cannot assign to ... on a removed GuiSliderHandle"
-                    self.panels.pop(client_id, None)
+                    self._browsers.pop(client_id, None)
 
     def take_control(self, client_id: int | None) -> bool:
         """Whether ``client_id`` holds control now (taken if it was free)."""
@@ -515,8 +526,17 @@ class GaitlabApp(PresetTab):
             return
         if self._may_control(event.client):
             self.control.set_speed(float(event.target.value))
-        else:
-            self._speed.value = self.control.speed
+        speed = self.control.speed  # the holder's value, for everyone (a refusal snaps back)
+        self._for_each_browser(lambda _client_id, widgets: widgets.drive.show(speed=speed))
+
+    @guarded
+    def _on_stride(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        if self._may_control(event.client):
+            self._teleop_stride = float(event.target.value)
+        stride = self._teleop_stride
+        self._for_each_browser(lambda _client_id, widgets: widgets.drive.show(stride=stride))
 
     @guarded
     def _on_stop(self, event: viser.GuiEvent) -> None:
@@ -547,7 +567,7 @@ class GaitlabApp(PresetTab):
             client_id,
             direction=math.radians(direction_deg),
             turn_direction=turn,
-            stride_length=float(self._teleop_stride.value),
+            stride_length=self._teleop_stride,
         )
         self.control.resume()
 
@@ -633,23 +653,26 @@ class GaitlabApp(PresetTab):
             self.quality.refresh()
 
     def _follow_camera(self, snap: RunnerSnapshot) -> None:
-        """Keep every browser's camera looking at the body (its view angle and distance stay
-        the user's: only the point looked at moves with the robot in the ground plane).
+        """Keep the camera of every browser that asks for it ("Camera follows the robot",
+        ticked by default) looking at the body (its view angle and distance stay the user's:
+        only the point looked at moves with the robot in the ground plane).
 
         Idempotent and newest-wins: each update is the whole desired camera (position and
         look-at), and it is sent again every :data:`CAMERA_REFRESH_FRAMES` frames even when
         the server's copy of the camera already matches, so a browser that lagged, dropped or
         overrode an update catches up by itself (viser keeps only the newest camera message
         for a slow browser)."""
-        if not self._follow.value:
-            return
         target = np.array([*snap.state.base_position[:2], CAMERA_LOOK_AT[2]])
         clients = self.server.get_clients()
+        drives = self.drives
         for gone in self._followed.keys() - clients.keys():
             # A browser that left while this frame was being drawn (the disconnect callback
             # runs on another thread): forget it here too, or churn would leave entries.
             self._followed.pop(gone, None)
         for client_id, client in clients.items():
+            drive = drives.get(client_id)
+            if drive is not None and not drive.follow.value:
+                continue
             camera = client.camera
             # One read of each: the event loop may replace them with the browser's report.
             look_at = np.array(camera.look_at, dtype=float)
