@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import pytest
 
+from gaitlab.realtime import freeze_heap
 from gaitlab.robot.catalog import load_robot
 from gaitlab.serial.backend import SerialBackend
 from gaitlab.serial.emulator import FirmwareEmulator
+
+
+def pytest_collection_finish(session):
+    """Every test module is imported: freeze what the imports built, as gaitlab's own processes
+    do (gaitlab.realtime), so that a full garbage collection of this big process cannot stall
+    an emulator's loop thread (in this process) for a hundred milliseconds."""
+    freeze_heap()
 
 
 @pytest.fixture(scope="module")
