@@ -209,7 +209,9 @@ def test_a_malformed_slider_value_changes_nothing_and_says_why(app, bad, caplog)
 
 
 def test_an_oversize_upload_is_refused_at_its_first_message(app):
-    uuid = app._upload_btn._impl.uuid
+    browser = viser_client.Browser(app)  # a page with its own upload button
+    uuid = browser.presets.upload._impl.uuid
+    browser.close()
     start = viser_messages.FileTransferStartUpload(
         source_component_uuid=uuid,
         transfer_uuid="t-1",

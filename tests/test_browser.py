@@ -184,7 +184,7 @@ def test_download_upload_round_trip_and_a_rejected_upload(app, page, tmp_path):
     app.pause_rendering()
     open_tab(page, "Presets")
     with page.expect_download() as download:
-        page.locator(f'button[id="{uid(app._download_btn)}"]').click()
+        page.locator(f'button[id="{uid(app.preset_form.download)}"]').click()
     path = tmp_path / "downloaded.json"
     download.value.save_as(str(path))
     saved = app.params
@@ -193,7 +193,7 @@ def test_download_upload_round_trip_and_a_rejected_upload(app, page, tmp_path):
 
     app.change_params(app.lock.holder, stride_length=0.03, gait="trot")
     assert app.params != saved
-    upload = page.locator(f'input[id="file_upload_{uid(app._upload_btn)}"]')
+    upload = page.locator(f'input[id="file_upload_{uid(app.preset_form.upload)}"]')
     upload.set_input_files(str(path))
     wait_for(lambda: app.params == saved, what="the uploaded preset")
 

@@ -211,7 +211,7 @@ def _upload(app, name, content, client_id=1):
         target=SimpleNamespace(value=SimpleNamespace(name=name, content=content)),
         client=SimpleNamespace(client_id=client_id),
     )
-    app._on_upload(event)
+    app._on_upload(event, app.preset_form)
 
 
 def test_upload_round_trip_and_invalid_upload_changes_nothing(app):
@@ -244,9 +244,12 @@ def test_save_refuses_to_overwrite_without_confirmation(app, monkeypatch):
     app.presets.save(Preset("taken", GaitParams(beta=3.0)), overwrite=True)
     client = SimpleNamespace(client_id=1, gui=None)
     asked = []
-    monkeypatch.setattr(app, "_confirm_overwrite", lambda c, preset: asked.append(preset.name))
-    app._name_txt.value = "taken"
-    app._on_save(SimpleNamespace(client=client))
+    monkeypatch.setattr(
+        app, "_confirm_overwrite", lambda c, preset, form: asked.append(preset.name)
+    )
+    form = app.preset_form
+    form.name.value = "taken"
+    app._on_save(SimpleNamespace(client=client), form)
     assert asked == ["taken"]
     assert app.presets.load("taken").params.beta == 3.0  # untouched until confirmed
 
@@ -464,6 +467,35 @@ def test_the_drive_tab_is_each_browsers_own_too(app):
         driver.close()
         watcher.close()
     assert wait_for(lambda: watcher.client_id not in app.drives, timeout=30.0)
+
+
+def test_the_presets_form_is_each_browsers_own_and_a_save_shows_in_every_list(app):
+    """Load and Upload change the gait: disabled for a browser without control. Saving or
+    downloading the parameters in force is for everyone, and a new preset shows in every
+    browser's list (selected in the saver's)."""
+    driver, watcher = viser_client.Browser(app), viser_client.Browser(app)
+    try:
+        assert app.take_control(driver.client_id)
+        theirs = watcher.presets
+        assert wait_for(lambda: theirs.load.disabled and theirs.upload.disabled)
+        assert theirs.preset.disabled
+        assert not (theirs.save.disabled or theirs.download.disabled or theirs.name.disabled)
+        assert not (driver.presets.load.disabled or driver.presets.upload.disabled)
+        before = app.params
+        mine = preset_to_json(Preset("mine", GaitParams())).encode()
+        _upload(app, "mine.json", mine, client_id=watcher.client_id)
+        assert app.params == before and "read-only" in app.last_error
+        theirs.name.value = "watched_gait"
+        client = app.server.get_clients()[watcher.client_id]
+        app._on_save(SimpleNamespace(client=client), theirs)
+        assert app.presets.load("watched_gait").params == app.params
+        assert "watched_gait" in driver.presets.preset.options
+        assert theirs.preset.value == "watched_gait"
+        assert driver.presets.preset.value != "watched_gait"  # the other's choice is kept
+    finally:
+        app.lock.release(driver.client_id)
+        driver.close()
+        watcher.close()
 
 
 def test_a_browser_that_unticks_camera_follow_keeps_its_own_camera(app):

@@ -72,6 +72,7 @@ class Browser:
                 self.client_id = max(new)
                 self.panel = app.panels[self.client_id]
                 self.drive = app.drives[self.client_id]
+                self.presets = app.preset_forms[self.client_id]
                 return
             if time.monotonic() > deadline:
                 raise AssertionError("the app did not see the browser connect")

@@ -39,7 +39,7 @@ from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.drive_panel import TELEOP_MOVES, TELEOP_TURNS, DrivePanel
 from gaitlab.app.web.lock import ControlLock
 from gaitlab.app.web.plots import LegPlots
-from gaitlab.app.web.preset_tab import PresetTab
+from gaitlab.app.web.preset_tab import PresetForm, PresetTab
 from gaitlab.app.web.quality_panel import QualityPanel
 from gaitlab.app.web.ranges import robot_ranges
 from gaitlab.app.web.scene import RobotScene
@@ -82,11 +82,13 @@ class BrowserWidgets:
 
     params: ParamPanel
     drive: DrivePanel
+    presets: PresetForm
 
     def set_enabled(self, enabled: bool) -> None:
         """Enabled for the browser that may drive, disabled for one that watches."""
         self.params.set_enabled(enabled)
         self.drive.set_enabled(enabled)
+        self.presets.set_enabled(enabled)
 
 
 class GaitlabApp(PresetTab):
@@ -224,7 +226,8 @@ class GaitlabApp(PresetTab):
         if backend.needs_arming:
             with tabs.add_tab("Hardware"):
                 self._build_hardware_tab(gui)
-        with tabs.add_tab("Presets"):
+        self._presets_tab = tabs.add_tab("Presets")
+        with self._presets_tab:
             self._build_presets_tab(gui, preset_name)
         with tabs.add_tab("Quality"):
             self.quality = QualityPanel(
@@ -280,8 +283,25 @@ class GaitlabApp(PresetTab):
             button = client.gui.add_button(self._control_label(client.client_id))
             button.on_click(lambda e: self._toggle_control(e.client))
         self._control_buttons[client.client_id] = button
-        # This browser's own widgets, inside the shared tabs: disabled while another browser
-        # holds control, and always showing the values in force.
+        try:
+            widgets = self._build_browser_widgets(client)
+            widgets.params.show(self._params)
+            with self._panels_lock:  # lock changes apply under it too: no stale enabled state
+                self._browsers[client.client_id] = widgets
+                widgets.set_enabled(self.lock.holder in (None, client.client_id))
+        except (KeyError, RuntimeError):
+            # viser removes a browser's widgets when it leaves, also halfway through building
+            # them ("KeyError: <container uuid>", "Cannot assign to ... on a removed ...").
+            if client.client_id in self.server.get_clients():
+                raise
+        if client.client_id not in self.server.get_clients():
+            # It left while its widgets were being built (its disconnect hook already ran).
+            with self._panels_lock:
+                self._browsers.pop(client.client_id, None)
+
+    def _build_browser_widgets(self, client: viser.ClientHandle) -> BrowserWidgets:
+        """This browser's own widgets, inside the shared tabs: disabled while another browser
+        holds control, and always showing the values in force."""
         with self._build_lock:  # one `with tab` at a time (viser's rule)
             with self._gait_tab:
                 panel = ParamPanel(
@@ -298,15 +318,9 @@ class GaitlabApp(PresetTab):
                     on_turn=self._on_turn,
                     on_stride=self._on_stride,
                 )
-        widgets = BrowserWidgets(panel, drive)
-        panel.show(self._params)
-        with self._panels_lock:  # the lock changes apply under it too: no stale enabled state
-            self._browsers[client.client_id] = widgets
-            widgets.set_enabled(self.lock.holder in (None, client.client_id))
-        if client.client_id not in self.server.get_clients():
-            # It left while its widgets were being built (its disconnect hook already ran).
-            with self._panels_lock:
-                self._browsers.pop(client.client_id, None)
+            with self._presets_tab:
+                presets = self._build_preset_form(client.gui)
+        return BrowserWidgets(panel, drive, presets)
 
     def _control_label(self, client_id: int) -> str:
         holder = self.lock.holder
@@ -397,6 +411,18 @@ class GaitlabApp(PresetTab):
         """Each connected browser's Drive tab widgets, by client id (a copy)."""
         with self._panels_lock:
             return {client_id: w.drive for client_id, w in self._browsers.items()}
+
+    @property
+    def preset_forms(self) -> dict[int, PresetForm]:
+        """Each connected browser's Presets tab form, by client id (a copy)."""
+        with self._panels_lock:
+            return {client_id: w.presets for client_id, w in self._browsers.items()}
+
+    @property
+    def preset_form(self) -> PresetForm | None:
+        """The Presets tab form of the first browser still connected (None without one)."""
+        forms = self.preset_forms
+        return forms[min(forms)] if forms else None
 
     @property
     def panel(self) -> ParamPanel | None:
