@@ -240,10 +240,11 @@ def test_a_tuning_run_shows_its_trials_and_the_best_is_applied(app, page):
     """The Tune tab: Start in the page, the trials and the best reach the page, "Try best"
     puts the best parameters in force."""
     tune = app.tune
-    tune.trials.value, tune.seconds.value, tune.seeds.value = "2", "1", "1"
-    for name, box in tune.tuned.items():
+    form = tune.forms[min(tune.forms)]  # the page's own form
+    form.trials.value, form.seconds.value, form.seeds.value = "2", "1", "1"
+    for name, box in form.tuned.items():
         box.value = name == "stride_length"
-    tune.ranges["stride_length"].value = "0.04:0.1"
+    form.ranges["stride_length"].value = "0.04:0.1"
     app.pause_rendering()
     open_tab(page, "Tune")
     page.get_by_role("button", name="Start tuning").click()

@@ -12,6 +12,7 @@ import os
 import time
 
 import pytest
+import viser_client
 
 from gaitlab.app.runner import Runner
 from gaitlab.app.web import GaitlabApp
@@ -106,7 +107,11 @@ def app(a1, tmp_path_factory):
     runner = Runner(GaitGenerator(a1), KinematicBackend(a1))
     library = PresetLibrary(user_dir=tmp_path_factory.mktemp("presets"))
     app = GaitlabApp(runner, port=0, presets=library, tune_executor=lambda _n: InlineExecutor())
+    browser = viser_client.Browser(app)  # the form is each browser's own
+    app.form = app.tune.forms[browser.client_id]
+    app.browser_id = browser.client_id
     yield app
+    browser.close()
     app.close()
 
 
@@ -129,8 +134,8 @@ def configure(panel, **values):
     ],
 )
 def test_a_bad_range_is_refused_and_nothing_starts(app, range_text, message):
-    configure(app.tune, range=range_text)
-    app.tune._on_start(_event(client_id=1))
+    configure(app.form, range=range_text)
+    app.tune.on_start(_event(client_id=app.browser_id), app.form)
     assert message in app.tune.result_md.content
     assert app.tune.tuning.snapshot().status in ("idle", "done", "stopped")
 
@@ -146,39 +151,44 @@ def test_a_bad_range_is_refused_and_nothing_starts(app, range_text, message):
     ],
 )
 def test_a_number_that_is_not_exactly_typed_is_refused(app, box, text, message):
-    configure(app.tune)
-    getattr(app.tune, box).value = text
-    app.tune._on_start(_event(client_id=1))
+    configure(app.form)
+    getattr(app.form, box).value = text
+    app.tune.on_start(_event(client_id=app.browser_id), app.form)
     assert message in app.tune.result_md.content
     assert not app.tune.tuning.snapshot().active
 
 
-def test_a_read_only_browser_cannot_start(app):
-    configure(app.tune)
-    app.lock.take(7)
+def test_a_read_only_browser_cannot_start_and_sees_the_form_disabled(app):
+    configure(app.form)
+    if app.lock.holder is not None:  # the earlier tests' browser took control
+        app.lock.release(app.lock.holder)
+    assert app.lock.take(7)
     try:
         with pytest.raises(GaitlabError, match="read-only"):
-            app.tune.start(8)
+            app.tune.start(app.browser_id, app.form)
+        assert app.form.start_btn.disabled and app.form.trials.disabled
+        assert all(box.disabled for box in app.form.tuned.values())
     finally:
         app.lock.release(7)
+    assert not (app.form.start_btn.disabled or app.form.trials.disabled)
 
 
 def test_the_tab_runs_tries_the_best_and_saves_it(app):
-    configure(app.tune)
+    configure(app.form)
     before = app.params
     with pytest.raises(GaitlabError, match="no complete trial"):
-        app.tune.try_best(1)
-    app.tune.start(1)
+        app.tune.try_best(app.browser_id)
+    app.tune.start(app.browser_id, app.form)
     assert app.tune.tuning.join(120.0)
     state = app.tune.tuning.snapshot()
     assert state.status == "done" and state.best_params is not None
     assert "| # | speed" in app.tune.table_md.content
     assert "done" in app.tune.status_md.content
-    assert not app.tune.try_btn.disabled and app.tune.start_btn.disabled is False
+    assert not app.form.try_btn.disabled and app.form.start_btn.disabled is False
     x, y, best = app.tune.plot.data
     assert list(x) == [r.number for r in state.rows] and best[-1] == max(v for v in y if v == v)
 
-    applied = app.tune.try_best(1)
+    applied = app.tune.try_best(app.browser_id)
     assert app.params == applied == state.best_params
     assert applied.gait == before.gait  # only the tuned parameter changed
     assert applied.replace(stride_length=before.stride_length) == before

@@ -44,7 +44,7 @@ from gaitlab.app.web.quality_panel import QualityPanel
 from gaitlab.app.web.ranges import robot_ranges
 from gaitlab.app.web.scene import RobotScene
 from gaitlab.app.web.status import ACTION_COLORS, Action, StatusView, describe_status
-from gaitlab.app.web.tune_panel import TunePanel
+from gaitlab.app.web.tune_panel import TuneForm, TunePanel
 from gaitlab.core.analysis import measure_gait
 from gaitlab.core.gaits import GAIT_LABELS
 from gaitlab.core.legs import LEG_NAMES
@@ -83,12 +83,14 @@ class BrowserWidgets:
     params: ParamPanel
     drive: DrivePanel
     presets: PresetForm
+    tune: TuneForm
 
     def set_enabled(self, enabled: bool) -> None:
         """Enabled for the browser that may drive, disabled for one that watches."""
         self.params.set_enabled(enabled)
         self.drive.set_enabled(enabled)
         self.presets.set_enabled(enabled)
+        self.tune.set_enabled(enabled)
 
 
 class GaitlabApp(PresetTab):
@@ -236,7 +238,8 @@ class GaitlabApp(PresetTab):
                 has_contacts=backend.has_physics,
                 mass=self.model.mass,
             )
-        with tabs.add_tab("Tune"):
+        self._tune_tab = tabs.add_tab("Tune")
+        with self._tune_tab:
             self.tune = TunePanel(
                 gui, self, robot=str(self.model.urdf_path), make_executor=self._tune_executor
             )
@@ -296,8 +299,7 @@ class GaitlabApp(PresetTab):
                 raise
         if client.client_id not in self.server.get_clients():
             # It left while its widgets were being built (its disconnect hook already ran).
-            with self._panels_lock:
-                self._browsers.pop(client.client_id, None)
+            self._forget_browser(client.client_id)
 
     def _build_browser_widgets(self, client: viser.ClientHandle) -> BrowserWidgets:
         """This browser's own widgets, inside the shared tabs: disabled while another browser
@@ -320,7 +322,14 @@ class GaitlabApp(PresetTab):
                 )
             with self._presets_tab:
                 presets = self._build_preset_form(client.gui)
-        return BrowserWidgets(panel, drive, presets)
+            with self._tune_tab:
+                tune = self.tune.add_form(client.client_id, client.gui)
+        return BrowserWidgets(panel, drive, presets, tune)
+
+    def _forget_browser(self, client_id: int) -> None:
+        with self._panels_lock:
+            self._browsers.pop(client_id, None)
+        self.tune.remove_form(client_id)
 
     def _control_label(self, client_id: int) -> str:
         holder = self.lock.holder
@@ -340,8 +349,7 @@ class GaitlabApp(PresetTab):
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         self._followed.pop(client.client_id, None)
         self._control_buttons.pop(client.client_id, None)
-        with self._panels_lock:
-            self._browsers.pop(client.client_id, None)
+        self._forget_browser(client.client_id)
         if self.lock.drop(client.client_id):
             log.info("controlling browser #%s left: stopping the robot in place", client.client_id)
             self.control.pause()

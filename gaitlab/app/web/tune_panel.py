@@ -7,11 +7,18 @@ them, so the control loop keeps a core), starting from the parameters in force. 
 moves the live robot to the best parameters found, smoothly (as loading a preset: the
 oscillators are not reset); "Save best as preset" stores them under a name the user types.
 Nothing is written to disk otherwise.
+
+The form (objective, parameters, budget and the buttons) is each browser's own
+(:class:`TuneForm`, viser's per-client GUI inside the shared tab): a browser without control
+sees it disabled, except "Save best as preset", which only writes a preset and is for everyone.
+The run and its display (status, plot, table, messages) are shared: every browser sees the
+same run.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -30,7 +37,7 @@ if TYPE_CHECKING:
     from gaitlab.robot.model import RobotModel
     from gaitlab.tune.executors import EpisodeExecutor
 
-__all__ = ["TunePanel"]
+__all__ = ["TuneForm", "TunePanel"]
 
 TABLE_ROWS = 8
 """Newest trials shown in the table."""
@@ -69,11 +76,119 @@ def _range_text(name: str, model: RobotModel) -> str:
     return f"{spec.to_display(low):.4g}:{spec.to_display(high):.4g}"
 
 
+class TuneForm:
+    """One browser's Tune widgets (build it inside the Tune tab, with the browser's own GUI);
+    its buttons call the shared :class:`TunePanel`."""
+
+    def __init__(self, gui: viser.GuiApi, panel: TunePanel, model: RobotModel) -> None:
+        self.objective = gui.add_dropdown(
+            "Objective", tuple(OBJECTIVES), initial_value="speed", hint=_objective_hint()
+        )
+        # Text boxes read strictly at Start (viser's number box edits what is typed: 1e9 -> 19).
+        self.target_speed = gui.add_text(
+            "Target speed [m/s]", "0.3", hint="v* of tracking, efficiency and stability"
+        )
+        self.tuned: dict[str, viser.GuiCheckboxHandle] = {}
+        self.ranges: dict[str, viser.GuiTextHandle] = {}
+        with gui.add_folder("Parameters to tune"):
+            for name in DEFAULT_SPACE:
+                spec = SPEC_BY_NAME[name]
+                self.tuned[name] = gui.add_checkbox(name, True, hint=spec.help)
+                unit = f" [{spec.shown_unit}]" if spec.shown_unit else ""
+                self.ranges[name] = gui.add_text(
+                    f"{name} range{unit}", _range_text(name, model), hint="LO:HI"
+                )
+        with gui.add_folder("Budget"):
+            self.trials = gui.add_text("Trials", str(DEFAULT_TRIALS), hint=f"1..{MAX_TRIALS}")
+            self.seconds = gui.add_text(
+                "Seconds per episode", f"{DEFAULT_SECONDS:g}", hint="gait time after the stand-up"
+            )
+            self.seeds = gui.add_text(
+                "Episodes per trial", str(DEFAULT_SEEDS), hint=f"1..{MAX_PAGE_SEEDS}"
+            )
+        self.start_btn = gui.add_button("Start tuning", icon=viser.Icon.PLAYER_PLAY)
+        self.stop_btn = gui.add_button("Stop tuning", icon=viser.Icon.PLAYER_STOP, disabled=True)
+        self.try_btn = gui.add_button("Try best on the robot", disabled=True)
+        self.name_txt = gui.add_text("Preset name", "tuned")
+        self.save_btn = gui.add_button("Save best as preset", disabled=True)
+        self.start_btn.on_click(lambda event: panel.on_start(event, self))
+        self.stop_btn.on_click(lambda event: panel.on_stop(event))
+        self.try_btn.on_click(lambda event: panel.on_try(event))
+        self.save_btn.on_click(lambda event: panel.on_save(event, self))
+        self._may_drive = True
+        self._active = self._has_best = False
+
+    def inputs(self) -> tuple[Any, ...]:
+        """The widgets that make up a request."""
+        return (
+            self.objective,
+            self.target_speed,
+            *self.tuned.values(),
+            *self.ranges.values(),
+            self.trials,
+            self.seconds,
+            self.seeds,
+        )
+
+    def set_enabled(self, enabled: bool) -> None:
+        """This browser may drive (start, stop, try) or only watches."""
+        self._may_drive = enabled
+        self._apply()
+
+    def show_run(self, *, active: bool, has_best: bool) -> None:
+        """The run's state changed: enable the buttons that apply now."""
+        self._active, self._has_best = active, has_best
+        self._apply()
+
+    def _apply(self) -> None:
+        drive = self._may_drive
+        wanted = [(handle, not drive) for handle in self.inputs()]
+        wanted += [
+            (self.start_btn, not drive or self._active),
+            (self.stop_btn, not drive or not self._active),
+            (self.try_btn, not drive or not self._has_best),
+            (self.save_btn, not self._has_best),  # saving a preset is for everyone
+        ]
+        for handle, disabled in wanted:
+            if handle.disabled != disabled:
+                handle.disabled = disabled
+
+    def request(self, *, robot: str, model: RobotModel, params: GaitParams) -> Any:
+        """The :class:`~gaitlab.tune.study.TuneConfig` of the widgets, starting from
+        ``params`` (raises GaitlabError)."""
+        fixed = [name for name, box in self.tuned.items() if not box.value]
+        space = [
+            f"{name}={self.ranges[name].value.strip()}"
+            for name, box in self.tuned.items()
+            if box.value
+        ]
+        trials = _whole(self.trials.value, "trials", MAX_TRIALS)
+        seeds = _whole(self.seeds.value, "episodes per trial", MAX_PAGE_SEEDS)
+        start = Preset("page", params, "the gait in force when tuning started")
+        return make_config(
+            robot=robot,
+            model=model,
+            start=start,
+            objective=str(self.objective.value),
+            space=space,
+            fixed=fixed,
+            target_speed=parse_number(self.target_speed.value, "target speed"),
+            trials=trials,
+            seconds=parse_number(self.seconds.value, "seconds per episode"),
+            seeds=seeds,
+        )
+
+
+def _objective_hint() -> str:
+    return "; ".join(f"{o.name}: {o.summary}" for o in OBJECTIVES.values())
+
+
 class TunePanel:
-    """The Tune tab's widgets; build it inside the tab's context.
+    """The Tune tab's shared part (the run and its display); build it inside the tab's
+    context. Each browser's form comes from :meth:`add_form`.
 
     Args:
-        gui: where the widgets go.
+        gui: where the shared widgets go (they follow every browser's form).
         host: the app (current parameters, presets, control).
         robot: the robot as the workers load it (built-in name or URDF path).
         make_executor: builds a run's executor from a worker count (tests pass an in-process
@@ -90,6 +205,8 @@ class TunePanel:
     ) -> None:
         self._host = host
         self._robot = robot
+        self._forms: dict[int, TuneForm] = {}
+        self._forms_lock = threading.Lock()
         self.tuning = LiveTuning(make_executor=make_executor, on_change=self.refresh)
         self._config: Any = None
         workers = page_workers()
@@ -99,34 +216,8 @@ class TunePanel:
             "robot keeps walking). Each trial walks a few episodes with random oscillator "
             "starts and ±20 % ground friction; a fall fails the trial."
         )
-        self.objective = gui.add_dropdown(
-            "Objective", tuple(OBJECTIVES), initial_value="speed", hint=self._objective_hint()
-        )
-        # Text boxes read strictly at Start (viser's number box edits what is typed: 1e9 -> 19).
-        self.target_speed = gui.add_text(
-            "Target speed [m/s]", "0.3", hint="v* of tracking, efficiency and stability"
-        )
-        self.tuned: dict[str, viser.GuiCheckboxHandle] = {}
-        self.ranges: dict[str, viser.GuiTextHandle] = {}
-        with gui.add_folder("Parameters to tune"):
-            for name in DEFAULT_SPACE:
-                spec = SPEC_BY_NAME[name]
-                self.tuned[name] = gui.add_checkbox(name, True, hint=spec.help)
-                unit = f" [{spec.shown_unit}]" if spec.shown_unit else ""
-                self.ranges[name] = gui.add_text(
-                    f"{name} range{unit}", _range_text(name, host.model), hint="LO:HI"
-                )
-        with gui.add_folder("Budget"):
-            self.trials = gui.add_text("Trials", str(DEFAULT_TRIALS), hint=f"1..{MAX_TRIALS}")
-            self.seconds = gui.add_text(
-                "Seconds per episode", f"{DEFAULT_SECONDS:g}", hint="gait time after the stand-up"
-            )
-            self.seeds = gui.add_text(
-                "Episodes per trial", str(DEFAULT_SEEDS), hint=f"1..{MAX_PAGE_SEEDS}"
-            )
-        self.start_btn = gui.add_button("Start tuning", icon=viser.Icon.PLAYER_PLAY)
-        self.stop_btn = gui.add_button("Stop tuning", icon=viser.Icon.PLAYER_STOP, disabled=True)
-        self.status_md = gui.add_markdown("Not started.")
+        # Below every browser's own form (client widgets are numbered after these otherwise).
+        self.status_md = gui.add_markdown("Not started.", order=1e9)
         self.plot = gui.add_uplot(
             data=_EMPTY_PLOT,
             series=(
@@ -137,61 +228,54 @@ class TunePanel:
             scales={"x": {"time": False, "auto": True}, "y": {"auto": True}},
             title="Objective per trial, and the best so far",
             aspect=2.0,
+            order=1e9 + 1,
         )
-        self.table_md = gui.add_markdown("")
-        self.try_btn = gui.add_button("Try best on the robot", disabled=True)
-        self.name_txt = gui.add_text("Preset name", "tuned")
-        self.save_btn = gui.add_button("Save best as preset", disabled=True)
-        self.result_md = gui.add_markdown("")
-        self.start_btn.on_click(self._on_start)
-        self.stop_btn.on_click(lambda _e: self.tuning.stop())
-        self.try_btn.on_click(self._on_try)
-        self.save_btn.on_click(self._on_save)
+        self.table_md = gui.add_markdown("", order=1e9 + 2)
+        self.result_md = gui.add_markdown("", order=1e9 + 3)
+
+    # ------------------------------------------------------------------ forms
+
+    def add_form(self, client_id: int, gui: viser.GuiApi) -> TuneForm:
+        """Build ``client_id``'s form (inside the tab) showing the run's state."""
+        form = TuneForm(gui, self, self._host.model)
+        state = self.tuning.snapshot()
+        form.show_run(active=state.active, has_best=state.best_params is not None)
+        with self._forms_lock:
+            self._forms[client_id] = form
+        return form
+
+    def remove_form(self, client_id: int) -> None:
+        with self._forms_lock:
+            self._forms.pop(client_id, None)
+
+    @property
+    def forms(self) -> dict[int, TuneForm]:
+        """Each connected browser's form, by client id (a copy)."""
+        with self._forms_lock:
+            return dict(self._forms)
 
     # ------------------------------------------------------------------ actions
 
-    @staticmethod
-    def _objective_hint() -> str:
-        return "; ".join(f"{o.name}: {o.summary}" for o in OBJECTIVES.values())
-
-    def request(self) -> Any:
-        """The :class:`~gaitlab.tune.study.TuneConfig` of the widgets (raises GaitlabError)."""
-        fixed = [name for name, box in self.tuned.items() if not box.value]
-        space = [
-            f"{name}={self.ranges[name].value.strip()}"
-            for name, box in self.tuned.items()
-            if box.value
-        ]
-        trials = _whole(self.trials.value, "trials", MAX_TRIALS)
-        seeds = _whole(self.seeds.value, "episodes per trial", MAX_PAGE_SEEDS)
-        start = Preset("page", self._host.params, "the gait in force when tuning started")
-        return make_config(
-            robot=self._robot,
-            model=self._host.model,
-            start=start,
-            objective=str(self.objective.value),
-            space=space,
-            fixed=fixed,
-            target_speed=parse_number(self.target_speed.value, "target speed"),
-            trials=trials,
-            seconds=parse_number(self.seconds.value, "seconds per episode"),
-            seeds=seeds,
-        )
-
-    def start(self, client_id: int | None) -> None:
-        """Start a run from the widgets' request (raises GaitlabError: nothing starts)."""
+    def start(self, client_id: int | None, form: TuneForm) -> None:
+        """Start a run from ``form``'s request (raises GaitlabError: nothing starts)."""
         if not self._host.take_control(client_id):
             raise GaitlabError("read-only: another browser holds control")
-        config = self.request()
+        config = form.request(robot=self._robot, model=self._host.model, params=self._host.params)
         self._config = config
         self.tuning.start(config)
 
-    def _on_start(self, event: viser.GuiEvent) -> None:
+    def on_start(self, event: viser.GuiEvent, form: TuneForm) -> None:
         try:
-            self.start(event.client.client_id if event.client else None)
+            self.start(event.client.client_id if event.client else None, form)
             self.result_md.content = ""
         except GaitlabError as exc:
             self.result_md.content = f"⚠ **{exc}**"
+
+    def on_stop(self, event: viser.GuiEvent) -> None:
+        if self._host.take_control(event.client.client_id if event.client else None):
+            self.tuning.stop()
+        else:
+            self.result_md.content = "⚠ **read-only: another browser holds control**"
 
     def try_best(self, client_id: int | None) -> GaitParams:
         best = self.tuning.snapshot().best_params
@@ -200,7 +284,7 @@ class TunePanel:
         self._host.load_preset(client_id, Preset("tuned", best, "best trial of the Tune tab"))
         return best
 
-    def _on_try(self, event: viser.GuiEvent) -> None:
+    def on_try(self, event: viser.GuiEvent) -> None:
         try:
             self.try_best(event.client.client_id if event.client else None)
             self.result_md.content = "The robot walks with the best parameters found."
@@ -221,9 +305,9 @@ class TunePanel:
             raise GaitlabError(f"a preset named {name!r} exists: choose another name") from None
         return name
 
-    def _on_save(self, event: viser.GuiEvent) -> None:
+    def on_save(self, event: viser.GuiEvent, form: TuneForm) -> None:
         try:
-            name = self.save_best(str(self.name_txt.value).strip())
+            name = self.save_best(str(form.name_txt.value).strip())
             self.result_md.content = f"Saved **{name}** to `{self._host.presets.user_dir}`."
         except GaitlabError as exc:
             self.result_md.content = f"⚠ **{exc}**"
@@ -233,11 +317,12 @@ class TunePanel:
     def refresh(self) -> None:
         """Show the run's state (called by the run after each change, from its thread)."""
         state = self.tuning.snapshot()
-        self.start_btn.disabled = state.active
-        self.stop_btn.disabled = not state.active
         has_best = state.best_params is not None
-        self.try_btn.disabled = not has_best
-        self.save_btn.disabled = not has_best
+        for client_id, form in self.forms.items():
+            try:
+                form.show_run(active=state.active, has_best=has_best)
+            except RuntimeError:  # its browser left: viser removed the widgets
+                self.remove_form(client_id)
         self.status_md.content = self._status_line(state)
         objective = self._config.objectives[0] if self._config else None
         self.plot.data = _plot_data(state.rows, objective)
