@@ -85,13 +85,18 @@ def wait_for(condition, timeout=10.0):
 
 
 class Page:
-    """One browser: presses buttons by sending what the page sends."""
+    """One browser with its own inputs (built as the app does on connect): presses buttons by
+    sending what the page sends."""
 
-    def __init__(self, server, panel) -> None:
+    def __init__(self, server, panel, folder) -> None:
         self.panel = panel
+        before = set(server.get_clients())
         self.ws = viser_client.connect(server.get_port(), None)
         self.ws.send(viser_client.encode(viser_client.CAMERA))
-        assert wait_for(lambda: server.get_clients())
+        assert wait_for(lambda: set(server.get_clients()) - before)
+        self.client_id = max(set(server.get_clients()) - before)
+        with folder:
+            self.form = panel.add_form(self.client_id, server.get_clients()[self.client_id].gui)
         self.presses = 0
 
     def press(self, button) -> str:
@@ -117,17 +122,18 @@ def setup(tmp_path):
         notify=lambda *_: None,
     )
     control = FakeControl(tmp_path / "calibration" / "a1.json")
-    with server.gui.add_folder("Calibration"):
+    folder = server.gui.add_folder("Calibration")
+    with folder:
         panel = CalibrationPanel(server.gui, control)
-    page = Page(server, panel)
+    page = Page(server, panel, folder)
     yield control, panel, page
     page.ws.close()
     server.stop()
     viser_guard.unregister_policy(server.get_port())
 
 
-def pick(panel, joint):
-    panel.joint.value = panel.joint.options[3 * joint[0] + joint[1]]
+def pick(form, joint):
+    form.joint.value = form.joint.options[3 * joint[0] + joint[1]]
 
 
 @pytest.mark.parametrize(
@@ -138,8 +144,8 @@ def test_nothing_is_sent_unless_armed_and_paused(setup, armed, mode, reason):
     control, panel, page = setup
     control.armed, control.current_mode = armed, mode
     panel.refresh()
-    assert all(button.disabled for button in panel.buttons)
-    for button in panel.buttons:
+    assert all(button.disabled for button in page.form.buttons)
+    for button in page.form.buttons:
         answer = page.press(button)
         assert "Refused, nothing changed" in answer and reason in answer
     assert control.calls == [] and not control.path.exists()
@@ -147,31 +153,31 @@ def test_nothing_is_sent_unless_armed_and_paused(setup, armed, mode, reason):
 
 def test_jog_steps_are_bounded_and_typed_numbers_parsed_strictly(setup):
     control, panel, page = setup
-    pick(panel, HIP)
-    panel.step_txt.value = "0.1"
+    pick(page.form, HIP)
+    page.form.step_txt.value = "0.1"
     for k in range(1, 4):
-        assert "Jogged +0.100" in page.press(panel.plus_btn)
+        assert "Jogged +0.100" in page.press(page.form.plus_btn)
         assert control.jog[HIP] == pytest.approx(0.1 * k)
-    assert "jog limit" in page.press(panel.plus_btn)  # 0.4 rad would be past MAX_JOG
+    assert "jog limit" in page.press(page.form.plus_btn)  # 0.4 rad would be past MAX_JOG
     jogs = [arg for name, arg in control.calls if name == "set_jog"]
     assert len(jogs) == 3 and max(np.abs(j).max() for j in jogs) <= MAX_JOG + 1e-12
     assert all(np.count_nonzero(j) == 1 for j in jogs)  # one joint only
     for typed in ("0.5", "nan", "1e9x", "", "-0.1"):
-        panel.step_txt.value = typed
-        assert "Refused" in page.press(panel.minus_btn)
+        page.form.step_txt.value = typed
+        assert "Refused" in page.press(page.form.minus_btn)
     assert len(control.calls) == 3
     assert MAX_JOG_STEP <= MAX_JOG
 
 
 def test_set_zero_computes_the_offset_applies_it_and_nothing_moves(setup):
     control, panel, page = setup
-    pick(panel, HIP)
-    panel.step_txt.value = "0.05"
-    page.press(panel.plus_btn)
+    pick(page.form, HIP)
+    page.form.step_txt.value = "0.05"
+    page.press(page.form.plus_btn)
     q_cmd = control.q_commanded().copy()
     servo_before = control.servo()
-    panel.ref_txt.value = "0.8"
-    assert "Zero set" in page.press(panel.zero_btn)
+    page.form.ref_txt.value = "0.8"
+    assert "Zero set" in page.press(page.form.zero_btn)
     name, new = control.calls[-1]
     assert name == "apply_calibration"
     assert new.offset[HIP] == pytest.approx(0.0 + 0.8 - q_cmd[HIP])
@@ -179,46 +185,46 @@ def test_set_zero_computes_the_offset_applies_it_and_nothing_moves(setup):
     assert np.allclose(control.servo(), servo_before, rtol=0, atol=1e-12)
     assert panel.steps[HIP].value == "direction"
     assert "2. Direction" in panel.instructions_md.content
-    assert "still being applied" in page.press(panel.zero_btn)  # until refresh sees it
+    assert "still being applied" in page.press(page.form.zero_btn)  # until refresh sees it
     panel.refresh()
-    panel.ref_txt.value = "0,8"
-    assert "not a number" in page.press(panel.zero_btn)
+    page.form.ref_txt.value = "0,8"
+    assert "not a number" in page.press(page.form.zero_btn)
 
 
 def test_direction_check_is_a_small_move_and_flip_moves_nothing(setup):
     control, panel, page = setup
-    pick(panel, HIP)
-    panel.ref_txt.value = "0.8"
-    page.press(panel.zero_btn)
+    pick(page.form, HIP)
+    page.form.ref_txt.value = "0.8"
+    page.press(page.form.zero_btn)
     panel.refresh()  # the change is in force: the panel takes the next press
-    assert "make the small move first" in page.press(panel.flip_btn)
-    assert "Moved +0.050" in page.press(panel.check_btn)
+    assert "make the small move first" in page.press(page.form.flip_btn)
+    assert "Moved +0.050" in page.press(page.form.check_btn)
     assert control.jog[HIP] == pytest.approx(0.05) and np.count_nonzero(control.jog) == 1
     servo_before = control.servo()
-    assert "flipped" in page.press(panel.flip_btn)
+    assert "flipped" in page.press(page.form.flip_btn)
     _, flipped = control.calls[-1]
     assert flipped.direction[HIP] == -1
     assert np.allclose(control.servo(), servo_before, rtol=0, atol=1e-12)
     # Mirrored about the zero's reference: the joint reads what it really did.
     assert control.q_commanded()[HIP] == pytest.approx(0.8 - 0.05)
     panel.refresh()
-    page.press(panel.check_btn)
-    assert "confirmed" in page.press(panel.right_btn)
+    page.press(page.form.check_btn)
+    assert "confirmed" in page.press(page.form.right_btn)
     assert control.jog[HIP] == pytest.approx(0.0) and panel.steps[HIP].value == "limits"
 
 
 def test_limits_from_the_commanded_angle(setup):
     control, panel, page = setup
-    pick(panel, HIP)
-    panel.step_txt.value = "0.1"
-    page.press(panel.plus_btn)
+    pick(page.form, HIP)
+    page.form.step_txt.value = "0.1"
+    page.press(page.form.plus_btn)
     goal = control.q_commanded()[HIP]
-    assert "Upper limit set" in page.press(panel.upper_btn)
+    assert "Upper limit set" in page.press(page.form.upper_btn)
     assert control.cal.upper[HIP] == pytest.approx(goal)
     panel.refresh()
-    page.press(panel.minus_btn)
-    page.press(panel.minus_btn)
-    assert "Lower limit set" in page.press(panel.lower_btn)
+    page.press(page.form.minus_btn)
+    page.press(page.form.minus_btn)
+    assert "Lower limit set" in page.press(page.form.lower_btn)
     assert control.cal.lower[HIP] == pytest.approx(goal - 0.2)
     assert panel.steps[HIP].value == "done" and "Progress 1/12" in panel.progress_md.content
 
@@ -226,7 +232,7 @@ def test_limits_from_the_commanded_angle(setup):
 def test_save_writes_only_to_the_calibration_path(setup, tmp_path):
     control, panel, page = setup
     before = set(tmp_path.rglob("*"))
-    answer = page.press(panel.save_btn)
+    answer = page.press(page.form.save_btn)
     assert str(control.path) in answer
     assert set(tmp_path.rglob("*")) - before == {control.path.parent, control.path}
     loaded = load_calibration(control.path, control.model)
@@ -243,7 +249,59 @@ def test_a_failing_save_leaves_the_old_file_intact(setup, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(os, "replace", disk_full)
-    answer = page.press(panel.save_btn)
+    answer = page.press(page.form.save_btn)
     assert "Refused" in answer and "not saved" in answer
     assert control.path.read_text() == old_text
     assert sorted(p.name for p in control.path.parent.iterdir()) == ["a1.json"]  # no debris
+
+
+def test_a_watchers_inputs_are_disabled_and_it_sees_the_holders_joint(tmp_path):
+    server = viser_guard.start_server(
+        "127.0.0.1",
+        0,
+        make_policy=lambda bound: AccessPolicy.for_server("127.0.0.1", bound),
+        max_upload_bytes=1024,
+        notify=lambda *_: None,
+    )
+    try:
+        control = FakeControl(tmp_path / "a1.json")
+        holder: list[int] = []
+        folder = server.gui.add_folder("Calibration")
+        with folder:
+            panel = CalibrationPanel(
+                server.gui, control, may_control=lambda client: client.client_id in holder
+            )
+        mine, theirs = Page(server, panel, folder), Page(server, panel, folder)
+        holder.append(mine.client_id)
+        theirs.form.set_enabled(False)  # what the app does for a browser without control
+        assert all(b.disabled for b in theirs.form.buttons) and theirs.form.joint.disabled
+        assert not any(b.disabled for b in mine.form.buttons)
+        # A forged press from the watcher: refused by the lock, nothing is sent.
+        update = viser_messages.GuiUpdateMessage(theirs.form.plus_btn._impl.uuid, {"value": True})
+        theirs.ws.send(viser_client.encode(update))
+        mine.press(mine.form.plus_btn)  # the holder's press is answered after it
+        assert [name for name, _ in control.calls] == ["set_jog"]
+        # The holder picks a joint: the session's joint, shown in every browser.
+        label = mine.form.joint.options[3 * HIP[0] + HIP[1]]
+        mine.ws.send(
+            viser_client.encode(
+                viser_messages.GuiUpdateMessage(mine.form.joint._impl.uuid, {"value": label})
+            )
+        )
+        assert wait_for(lambda: theirs.form.joint.value == label)
+        # The watcher's choice snaps back to the session's.
+        other = mine.form.joint.options[0]
+        theirs.ws.send(
+            viser_client.encode(
+                viser_messages.GuiUpdateMessage(theirs.form.joint._impl.uuid, {"value": other})
+            )
+        )
+        assert wait_for(lambda: theirs.form.joint.value == label)
+        assert mine.form.joint.value == label
+        assert "Jogged" in mine.press(mine.form.plus_btn)
+        assert control.calls[-1][1][HIP] != 0.0  # the session's joint was jogged
+        for page in (mine, theirs):
+            page.ws.close()
+    finally:
+        server.stop()
+        viser_guard.unregister_policy(server.get_port())

@@ -395,6 +395,23 @@ def test_hardware_panel_arms_and_any_browser_can_e_stop():
             app._command(SimpleNamespace(client=SimpleNamespace(client_id=1)), app.control.arm)
             assert wait_for(lambda: backend.status.armed, timeout=5.0)
             assert wait_for(lambda: app.control.latest.mode.value in ("standing_up", "running"))
+            # A browser without control: its arming, connection and calibration inputs are
+            # its own and disabled, and Disarm works for it (stopping is never refused).
+            watcher = viser_client.Browser(app)
+            try:
+                widgets = app._browsers[watcher.client_id]
+                assert widgets.hardware.arm.disabled and widgets.hardware.port.disabled
+                assert all(b.disabled for b in widgets.calibration.buttons)
+                client = app.server.get_clients()[watcher.client_id]
+                app.last_error = ""
+                app._on_arm(SimpleNamespace(client=client), widgets.hardware)
+                assert "read-only" in app.last_error  # refused: it does not hold control
+                app._on_disarm(SimpleNamespace(client=client))
+                assert wait_for(lambda: not backend.status.armed, timeout=5.0)
+            finally:
+                watcher.close()
+            app._command(SimpleNamespace(client=SimpleNamespace(client_id=1)), app.control.arm)
+            assert wait_for(lambda: backend.status.armed, timeout=5.0)
             # Browser 2 does not hold control, but the e-stop works for everyone.
             app._on_estop(SimpleNamespace(client=SimpleNamespace(client_id=2)))
             assert wait_for(lambda: backend.status.estopped, timeout=5.0)

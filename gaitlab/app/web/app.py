@@ -33,10 +33,11 @@ from gaitlab.app.control.calibration import CalibrationAccess
 from gaitlab.app.runner import Runner, RunnerSnapshot
 from gaitlab.app.web import viser_guard
 from gaitlab.app.web.access import AccessPolicy
-from gaitlab.app.web.calibration_panel import CalibrationPanel
+from gaitlab.app.web.calibration_panel import CalibrationForm, CalibrationPanel
 from gaitlab.app.web.callbacks import guarded
 from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.drive_panel import TELEOP_MOVES, TELEOP_TURNS, DrivePanel
+from gaitlab.app.web.hardware_form import HardwareForm
 from gaitlab.app.web.lock import ControlLock
 from gaitlab.app.web.plots import LegPlots
 from gaitlab.app.web.preset_tab import PresetForm, PresetTab
@@ -84,6 +85,10 @@ class BrowserWidgets:
     drive: DrivePanel
     presets: PresetForm
     tune: TuneForm
+    hardware: HardwareForm | None = None
+    """Hardware only: arming and connection."""
+    calibration: CalibrationForm | None = None
+    """Hardware only: the calibration inputs."""
 
     def set_enabled(self, enabled: bool) -> None:
         """Enabled for the browser that may drive, disabled for one that watches."""
@@ -91,6 +96,10 @@ class BrowserWidgets:
         self.drive.set_enabled(enabled)
         self.presets.set_enabled(enabled)
         self.tune.set_enabled(enabled)
+        if self.hardware is not None:
+            self.hardware.set_enabled(enabled)
+        if self.calibration is not None:
+            self.calibration.set_enabled(enabled)
 
 
 class GaitlabApp(PresetTab):
@@ -133,6 +142,8 @@ class GaitlabApp(PresetTab):
         self._params: GaitParams = control.params
         self._edit_lock = threading.Lock()
         self._render_paused = threading.Event()
+        self._frame_lock = threading.Lock()
+        """Held while a frame is drawn (:meth:`pause_rendering` waits for it)."""
         self._stop = threading.Event()
         self.frame_cpu_ms: float | None = None
         """Mean CPU time of one rendered frame [ms] (render thread), for benchmarks."""
@@ -249,29 +260,39 @@ class GaitlabApp(PresetTab):
         self._update_cycle_text()
 
     def _build_hardware_tab(self, gui: viser.GuiApi) -> None:
+        """The shared part: Disarm (everyone, like the E-STOP), the link statistics, the
+        ghost and the calibration session; each browser's controls go into the folders."""
         self.scene.enable_ghost()
-        with gui.add_folder("Safety"):
-            arm = gui.add_button("Arm (starts from the measured pose)", color="green")
-            disarm = gui.add_button("Disarm")
-            clear = gui.add_button("Clear e-stop (stays disarmed)")
-            arm.on_click(lambda e: self._command(e, self.control.arm))
-            disarm.on_click(lambda e: self._command(e, self.control.disarm))
-            clear.on_click(lambda e: self._command(e, self.control.clear_estop))
-        with gui.add_folder("Connection"):
-            self._device_txt = gui.add_text("Port", initial_value=self.control.info.device)
-            reconnect = gui.add_button("Reconnect")
-            reconnect.on_click(
-                lambda e: self._command(
-                    e, lambda: self.control.reconnect(str(self._device_txt.value) or None)
-                )
-            )
-            self._link_md = gui.add_markdown("")
+        self._safety_folder = gui.add_folder("Safety and connection")
+        with self._safety_folder:
+            disarm = gui.add_button("Disarm", hint="Stops the robot; works for everyone")
+            disarm.on_click(self._on_disarm)
+            self._link_md = gui.add_markdown("", order=1e9)  # below each browser's controls
         ghost = gui.add_checkbox("Show commanded pose (ghost)", initial_value=True)
         ghost.on_update(lambda e: self.scene.show_ghost(bool(e.target.value)))
-        with gui.add_folder("Calibration (paused, armed)", expand_by_default=False):
+        self._calibration_folder = gui.add_folder(
+            "Calibration (paused, armed)", expand_by_default=False
+        )
+        with self._calibration_folder:
             self.calibration = CalibrationPanel(
                 gui, CalibrationAccess(self.control), may_control=self._may_control
             )
+
+    @guarded
+    def _on_disarm(self, _event: viser.GuiEvent) -> None:
+        self.control.disarm()  # anyone, always: stopping is never refused
+
+    @guarded
+    def _on_arm(self, event: viser.GuiEvent, _form: HardwareForm) -> None:
+        self._command(event, self.control.arm)
+
+    @guarded
+    def _on_clear_estop(self, event: viser.GuiEvent, _form: HardwareForm) -> None:
+        self._command(event, self.control.clear_estop)
+
+    @guarded
+    def _on_reconnect(self, event: viser.GuiEvent, form: HardwareForm) -> None:
+        self._command(event, lambda: self.control.reconnect(str(form.port.value) or None))
 
     @guarded
     def _on_estop(self, event: viser.GuiEvent) -> None:
@@ -324,12 +345,26 @@ class GaitlabApp(PresetTab):
                 presets = self._build_preset_form(client.gui)
             with self._tune_tab:
                 tune = self.tune.add_form(client.client_id, client.gui)
-        return BrowserWidgets(panel, drive, presets, tune)
+            hardware = calibration = None
+            if self.control.info.needs_arming:
+                with self._safety_folder:
+                    hardware = HardwareForm(
+                        client.gui,
+                        self.control.info.device,
+                        on_arm=self._on_arm,
+                        on_clear_estop=self._on_clear_estop,
+                        on_reconnect=self._on_reconnect,
+                    )
+                with self._calibration_folder:
+                    calibration = self.calibration.add_form(client.client_id, client.gui)
+        return BrowserWidgets(panel, drive, presets, tune, hardware, calibration)
 
     def _forget_browser(self, client_id: int) -> None:
         with self._panels_lock:
             self._browsers.pop(client_id, None)
         self.tune.remove_form(client_id)
+        if self.control.info.needs_arming:
+            self.calibration.remove_form(client_id)
 
     def _control_label(self, client_id: int) -> str:
         holder = self.lock.holder
@@ -629,8 +664,10 @@ class GaitlabApp(PresetTab):
 
     def pause_rendering(self) -> None:
         """Stop posting scene, plot and panel updates (tests quiesce the page with it); the
-        status line above the tabs stays live."""
+        status line above the tabs stays live. Returns once a frame being drawn is done."""
         self._render_paused.set()
+        with self._frame_lock:
+            pass
 
     def resume_rendering(self) -> None:
         self._render_paused.clear()
@@ -657,7 +694,9 @@ class GaitlabApp(PresetTab):
             elif watched:
                 c0 = time.thread_time()
                 try:
-                    self._render_frame()
+                    with self._frame_lock:
+                        if not self._render_paused.is_set():  # paused meanwhile: no frame
+                            self._render_frame()
                 except Exception:  # a bad frame must not end the loop
                     log.exception("render frame failed")
                 cpu_total += time.thread_time() - c0

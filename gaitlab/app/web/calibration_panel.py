@@ -9,6 +9,11 @@ is a jog of one joint, at most :data:`MAX_JOG_STEP` per press and :data:`MAX_JOG
 pose, and never past the joint's limits; a calibration change never moves the robot (the control
 side rebases the held pose). Callbacks run on viser's thread pool: they only call the control
 (which enqueues) and update this panel's own widgets, never block.
+
+The inputs (joint, jog step, reference angle, the buttons) are each browser's own
+(:class:`CalibrationForm`, viser's per-client GUI, from :meth:`CalibrationPanel.add_form`):
+disabled in a browser without control. The calibration session (the joint chosen, each
+joint's step, the jog) and the texts are shared: every browser sees the same session.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 import viser
 
 from gaitlab.app.runner import MAX_JOG
+from gaitlab.app.web.per_browser import BrowserForms
 from gaitlab.backends.base import BackendStatus
 from gaitlab.core.legs import LEG_NAMES
 from gaitlab.core.params import parse_number
@@ -32,7 +38,13 @@ from gaitlab.serial import calibration_flow as flow
 from gaitlab.serial.calibration import Calibration, CalibrationError
 from gaitlab.serial.calibration_flow import CalibrationStep, Joint
 
-__all__ = ["MAX_JOG_STEP", "PENDING_TIMEOUT", "CalibrationControl", "CalibrationPanel"]
+__all__ = [
+    "MAX_JOG_STEP",
+    "PENDING_TIMEOUT",
+    "CalibrationControl",
+    "CalibrationForm",
+    "CalibrationPanel",
+]
 
 log = logging.getLogger(__name__)
 
@@ -99,8 +111,70 @@ class CalibrationControl(Protocol):
         ...
 
 
+class CalibrationForm:
+    """One browser's calibration inputs (build it with :meth:`CalibrationPanel.add_form`)."""
+
+    def __init__(self, gui: viser.GuiApi, labels: tuple[str, ...], selected: str) -> None:
+        self.joint = gui.add_dropdown("Joint", labels, initial_value=selected)
+        self.step_txt = gui.add_text("Jog step [rad]", initial_value="0.02")
+        self.minus_btn = gui.add_button("− jog")
+        self.plus_btn = gui.add_button("+ jog")
+        self.ref_txt = gui.add_text("Reference angle [rad]", initial_value="0")
+        self.zero_btn = gui.add_button("Set zero here")
+        self.check_btn = gui.add_button("Small move to check direction")
+        self.right_btn = gui.add_button("It moved the right way")
+        self.flip_btn = gui.add_button("It moved the wrong way (flip)")
+        self.lower_btn = gui.add_button("Set lower limit")
+        self.upper_btn = gui.add_button("Set upper limit")
+        self.skip_btn = gui.add_button("Skip this step")
+        self.save_btn = gui.add_button("Save calibration", color="green")
+        self.buttons = (
+            self.minus_btn,
+            self.plus_btn,
+            self.zero_btn,
+            self.check_btn,
+            self.right_btn,
+            self.flip_btn,
+            self.lower_btn,
+            self.upper_btn,
+            self.skip_btn,
+            self.save_btn,
+        )
+        """Every button (each refuses unless armed and paused)."""
+        self._may_drive = True
+        self._not_ready = True
+        self.showing = threading.local()
+
+    def set_enabled(self, enabled: bool) -> None:
+        """This browser holds control (or control is free), or it watches."""
+        self._may_drive = enabled
+        self._apply()
+
+    def show_ready(self, ready: bool) -> None:
+        """Whether the robot is armed and paused (the buttons work)."""
+        self._not_ready = not ready
+        self._apply()
+
+    def show_joint(self, label: str) -> None:
+        """Show the session's joint (without it counting as a choice of this browser)."""
+        if self.joint.value != label:
+            self.showing.active = True
+            try:
+                self.joint.value = label
+            finally:
+                self.showing.active = False
+
+    def _apply(self) -> None:
+        wanted = [(button, self._not_ready or not self._may_drive) for button in self.buttons]
+        wanted += [(w, not self._may_drive) for w in (self.joint, self.step_txt, self.ref_txt)]
+        for handle, disabled in wanted:
+            if handle.disabled != disabled:
+                handle.disabled = disabled
+
+
 class CalibrationPanel:
-    """The guided calibration widgets, built into the current viser container of ``gui``.
+    """The guided calibration: the shared session and texts, built into the current viser
+    container of ``gui``; each browser's inputs come from :meth:`add_form`.
 
     Args:
         gui: where to build (the app opens the Hardware tab's "Calibration" folder first).
@@ -124,8 +198,10 @@ class CalibrationPanel:
         self._lock = threading.Lock()
         cal = control.calibration()
         self.joints: list[Joint] = [(leg, j) for leg in range(4) for j in range(3)]
-        labels = [flow.joint_label(cal, joint) for joint in self.joints]
-        self._by_label = dict(zip(labels, self.joints, strict=True))
+        self._labels = tuple(flow.joint_label(cal, joint) for joint in self.joints)
+        self._by_label = dict(zip(self._labels, self.joints, strict=True))
+        self._joint_label = self._labels[0]
+        """The joint being calibrated (the holder's choice; every browser shows it)."""
         self.steps: dict[Joint, CalibrationStep] = dict.fromkeys(self.joints, CalibrationStep.ZERO)
         """Where each joint is in the flow."""
         self._refs: dict[Joint, float] = {}
@@ -134,42 +210,48 @@ class CalibrationPanel:
         self._checked: tuple[Joint, float] | None = None
         self._pending: tuple[Calibration, float] | None = None
         self._shown: dict[int, str] = {}
+        self._forms: BrowserForms[CalibrationForm] = BrowserForms()
 
         self.progress_md = gui.add_markdown("")
-        self.joint = gui.add_dropdown("Joint", tuple(labels), initial_value=labels[0])
         self.instructions_md = gui.add_markdown("")
-        self.step_txt = gui.add_text("Jog step [rad]", initial_value="0.02")
-        self.minus_btn = gui.add_button("− jog")
-        self.plus_btn = gui.add_button("+ jog")
-        self.ref_txt = gui.add_text("Reference angle [rad]", initial_value="0")
-        self.zero_btn = gui.add_button("Set zero here")
-        self.check_btn = gui.add_button("Small move to check direction")
-        self.right_btn = gui.add_button("It moved the right way")
-        self.flip_btn = gui.add_button("It moved the wrong way (flip)")
-        self.lower_btn = gui.add_button("Set lower limit")
-        self.upper_btn = gui.add_button("Set upper limit")
-        self.skip_btn = gui.add_button("Skip this step")
-        self.save_btn = gui.add_button("Save calibration", color="green")
-        self.live_md = gui.add_markdown("")
-        self.message_md = gui.add_markdown(f"Save writes `{control.calibration_path()}`.")
+        # Below every browser's own inputs (client widgets are numbered after these otherwise).
+        self.live_md = gui.add_markdown("", order=1e9)
+        self.message_md = gui.add_markdown(
+            f"Save writes `{control.calibration_path()}`.", order=1e9 + 1
+        )
+        self.refresh()
+
+    # -- forms ---------------------------------------------------------------------------------
+
+    def add_form(self, client_id: int, gui: viser.GuiApi) -> CalibrationForm:
+        """Build ``client_id``'s inputs (inside the panel's container)."""
+        form = CalibrationForm(gui, self._labels, self._joint_label)
         actions: list[tuple[viser.GuiButtonHandle, Callable[[], str]]] = [
-            (self.minus_btn, lambda: self._jog_by(-1.0)),
-            (self.plus_btn, lambda: self._jog_by(1.0)),
-            (self.zero_btn, self._set_zero),
-            (self.check_btn, self._check_direction),
-            (self.right_btn, self._confirm_direction),
-            (self.flip_btn, self._flip),
-            (self.lower_btn, lambda: self._set_limit("lower")),
-            (self.upper_btn, lambda: self._set_limit("upper")),
-            (self.skip_btn, self._skip),
-            (self.save_btn, self._save),
+            (form.minus_btn, lambda: self._jog_by(form, -1.0)),
+            (form.plus_btn, lambda: self._jog_by(form, 1.0)),
+            (form.zero_btn, lambda: self._set_zero(form)),
+            (form.check_btn, self._check_direction),
+            (form.right_btn, self._confirm_direction),
+            (form.flip_btn, self._flip),
+            (form.lower_btn, lambda: self._set_limit("lower")),
+            (form.upper_btn, lambda: self._set_limit("upper")),
+            (form.skip_btn, self._skip),
+            (form.save_btn, self._save),
         ]
-        self.buttons = tuple(button for button, _ in actions)
-        """Every button (each refuses unless armed and paused)."""
         for button, action in actions:
             button.on_click(self._handler(action))
-        self.joint.on_update(lambda _event: self._on_joint())
-        self.refresh()
+        form.joint.on_update(lambda event: self._on_joint(event, form))
+        with self._lock:
+            form.show_ready(self._not_ready_reason() is None)
+        return self._forms.add(client_id, form)
+
+    def remove_form(self, client_id: int) -> None:
+        self._forms.remove(client_id)
+
+    @property
+    def forms(self) -> dict[int, CalibrationForm]:
+        """Each connected browser's inputs, by client id (a copy)."""
+        return self._forms.copy()
 
     # -- the app's side ------------------------------------------------------------------------
 
@@ -189,10 +271,8 @@ class CalibrationPanel:
                     self._pending = None
                     self._say("⚠ The last change was not applied (the status line says why).")
             self._show_texts()
-            disabled = self._not_ready_reason() is not None
-            for button in self.buttons:
-                if button.disabled != disabled:
-                    button.disabled = disabled
+            ready = self._not_ready_reason() is None
+        self._forms.each(lambda form: form.show_ready(ready))
 
     # -- callbacks -----------------------------------------------------------------------------
 
@@ -217,13 +297,23 @@ class CalibrationPanel:
 
         return on_click
 
-    def _on_joint(self) -> None:
+    def _on_joint(self, event: viser.GuiEvent, form: CalibrationForm) -> None:
+        if getattr(form.showing, "active", False):
+            return  # the session's joint shown in this browser: not its choice
+        label = str(form.joint.value)
+        if event.client is not None and not self._may_control(event.client):
+            form.show_joint(self._joint_label)  # a watcher's change: back to the session's
+            return
         with self._lock:
-            self._checked = None
+            if label in self._by_label and label != self._joint_label:
+                self._joint_label = label
+                self._checked = None
             self._show_texts()
+        chosen = self._joint_label
+        self._forms.each(lambda f: f.show_joint(chosen))
 
-    def _jog_by(self, sign: float) -> str:
-        step = parse_number(str(self.step_txt.value), "jog step")
+    def _jog_by(self, form: CalibrationForm, sign: float) -> str:
+        step = parse_number(str(form.step_txt.value), "jog step")
         if not 0 < step <= MAX_JOG_STEP:
             raise CalibrationError(f"jog step: must be in (0, {MAX_JOG_STEP}] rad, got {step}")
         return self._move(sign * step, "Jogged")
@@ -242,9 +332,9 @@ class CalibrationPanel:
         self._jog = jog
         return f"{verb} {delta:+.3f} rad (jog {jog[joint]:+.3f} rad from the held pose)."
 
-    def _set_zero(self) -> str:
+    def _set_zero(self, form: CalibrationForm) -> str:
         joint = self._joint()
-        ref = parse_number(str(self.ref_txt.value), "reference angle")
+        ref = parse_number(str(form.ref_txt.value), "reference angle")
         cal = self._control.calibration()
         new = flow.set_zero(cal, joint, self._control.q_commanded(), ref=ref)
         self._apply(cal, new)
@@ -305,7 +395,7 @@ class CalibrationPanel:
     # -- helpers -------------------------------------------------------------------------------
 
     def _joint(self) -> Joint:
-        return self._by_label[str(self.joint.value)]
+        return self._by_label[self._joint_label]
 
     def _checked_joint(self) -> Joint:
         joint = self._joint()

@@ -18,13 +18,13 @@ same run.
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import viser
 
+from gaitlab.app.web.per_browser import BrowserForms
 from gaitlab.core.params import SPEC_BY_NAME, GaitParams, parse_number
 from gaitlab.errors import GaitlabError, ParameterError
 from gaitlab.robot.presets import Preset, PresetExistsError, PresetLibrary, check_preset_name
@@ -205,8 +205,7 @@ class TunePanel:
     ) -> None:
         self._host = host
         self._robot = robot
-        self._forms: dict[int, TuneForm] = {}
-        self._forms_lock = threading.Lock()
+        self._forms: BrowserForms[TuneForm] = BrowserForms()
         self.tuning = LiveTuning(make_executor=make_executor, on_change=self.refresh)
         self._config: Any = None
         workers = page_workers()
@@ -240,19 +239,15 @@ class TunePanel:
         form = TuneForm(gui, self, self._host.model)
         state = self.tuning.snapshot()
         form.show_run(active=state.active, has_best=state.best_params is not None)
-        with self._forms_lock:
-            self._forms[client_id] = form
-        return form
+        return self._forms.add(client_id, form)
 
     def remove_form(self, client_id: int) -> None:
-        with self._forms_lock:
-            self._forms.pop(client_id, None)
+        self._forms.remove(client_id)
 
     @property
     def forms(self) -> dict[int, TuneForm]:
         """Each connected browser's form, by client id (a copy)."""
-        with self._forms_lock:
-            return dict(self._forms)
+        return self._forms.copy()
 
     # ------------------------------------------------------------------ actions
 
@@ -318,11 +313,7 @@ class TunePanel:
         """Show the run's state (called by the run after each change, from its thread)."""
         state = self.tuning.snapshot()
         has_best = state.best_params is not None
-        for client_id, form in self.forms.items():
-            try:
-                form.show_run(active=state.active, has_best=has_best)
-            except RuntimeError:  # its browser left: viser removed the widgets
-                self.remove_form(client_id)
+        self._forms.each(lambda form: form.show_run(active=state.active, has_best=has_best))
         self.status_md.content = self._status_line(state)
         objective = self._config.objectives[0] if self._config else None
         self.plot.data = _plot_data(state.rows, objective)
