@@ -245,3 +245,86 @@ def test_a_read_only_tree_moves_the_cache_to_the_user_cache(tmp_path: Path):
 def test_numba_cache_dir_set_by_the_user_is_respected(tmp_path: Path):
     directory, why = jit.choose_cache_dir(tmp_path, environ={"NUMBA_CACHE_DIR": "/x"})
     assert directory is None and "NUMBA_CACHE_DIR" in why
+
+
+def _rotation_wxyz(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _turned(q: np.ndarray, omega: np.ndarray, eps: float) -> np.ndarray:
+    """The w-x-y-z orientation q turned for eps seconds at the world angular velocity omega."""
+    w, x, y, z = q
+    ox, oy, oz = omega
+    dq = 0.5 * np.array(
+        [
+            -ox * x - oy * y - oz * z,
+            ox * w + oy * z - oz * y,
+            oy * w + oz * x - ox * z,
+            oz * w + ox * y - oy * x,
+        ]
+    )
+    turned = q + eps * dq
+    return turned / np.linalg.norm(turned)
+
+
+def test_foot_point_velocities_is_the_motion_of_the_foot_point(a1):
+    """The contact point velocity is the time derivative of that material point of the last
+    link, the chain's forward kinematics (gaitlab.core.leg_chains) moved along the given joint
+    rates and base velocities: central differences, random states of every leg."""
+    from dataclasses import replace
+
+    from gaitlab.core.leg_chains import forward_kinematics
+    from gaitlab.core.leg_velocity import foot_point_velocities
+
+    jit.ensure_entry(foot_point_velocities)
+
+    chains = a1.chains
+    radius = np.array([0.02, 0.025, 0.0, 0.03])
+    rng = np.random.default_rng(3)
+    eps = 1e-6
+    for _ in range(5):
+        q = rng.uniform(chains.lower, chains.upper)
+        qd = rng.normal(0.0, 5.0, (4, 3))
+        wxyz = rng.normal(size=4)
+        wxyz /= np.linalg.norm(wxyz)
+        base = np.concatenate([rng.normal(size=3), wxyz, rng.normal(size=3), rng.normal(size=3)])
+        joints = np.stack([q, qd, np.zeros((4, 3))])
+        got = np.empty((4, 3))
+        foot_point_velocities(
+            joints,
+            base,
+            np.ascontiguousarray(chains.joint_origins),
+            np.ascontiguousarray(chains.joint_axes),
+            np.ascontiguousarray(chains.foot_offset),
+            radius,
+            got,
+        )
+        # The point in the last joint's frame: the foot centre, lowered by the radius along
+        # world z at this instant (the last frame's axes from FK of unit offsets).
+        body = _rotation_wxyz(wxyz)
+        origin = forward_kinematics(replace(chains, foot_offset=np.zeros((4, 3))), q)
+        last = np.stack(
+            [
+                forward_kinematics(replace(chains, foot_offset=np.tile(e, (4, 1))), q) - origin
+                for e in np.eye(3)
+            ],
+            axis=-1,
+        )  # (4, 3, 3): the last frame's rotation in the body frame
+        drop = np.einsum("lji,j->li", last, body.T @ np.array([0.0, 0.0, -1.0])) * radius[:, None]
+        point = replace(chains, foot_offset=chains.foot_offset + drop)
+
+        def position(s: float, point=point, q=q, qd=qd, base=base) -> np.ndarray:
+            rotation = _rotation_wxyz(_turned(base[3:7], base[10:13], s))
+            feet = forward_kinematics(point, q + s * qd)
+            return base[0:3] + s * base[7:10] + feet @ rotation.T
+
+        expected = (position(eps) - position(-eps)) / (2 * eps)
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+        assert np.abs(expected).max() > 1.0  # the points move: not a trivial zero

@@ -426,32 +426,118 @@ def test_foot_velocity_is_that_of_the_foot_point(a1: RobotModel):
     assert max(np.abs(s.foot_velocity).max() for s in states) > 0.3  # swing feet move
 
 
-def test_the_lazily_converted_foot_velocity_equals_the_eager_reading(a1: RobotModel):
-    """A state converts its foot velocities when first read: the value is that of its own
-    tick (read at once, read after later ticks, read in another thread) and survives
-    dataclasses.replace."""
+def _link_foot_velocities(backend: PyBulletBackend, model: RobotModel) -> np.ndarray:
+    """(4, 3) foot contact point velocities from PyBullet's own link states of the shanks
+    (an independent computation: the backend derives them from the joint and base readings)."""
+    pb, cid = backend._pb, backend._cid
+    shanks = backend._joint_indices[2::3]
+    links = pb.getLinkStates(
+        backend._robot,
+        shanks,
+        computeLinkVelocity=1,
+        computeForwardKinematics=1,
+        physicsClientId=cid,
+    )
+    velocity = np.empty((4, 3))
+    for leg, link in enumerate(links):
+        com, frame, orientation = np.array(link[0]), np.array(link[4]), link[5]
+        rotation = np.array(pb.getMatrixFromQuaternion(orientation)).reshape(3, 3)
+        point = frame + rotation @ model.chains.foot_offset[leg]
+        point[2] -= model.foot_radius[leg]
+        velocity[leg] = np.array(link[6]) + np.cross(link[7], point - com)
+    return velocity
+
+
+@pytest.mark.parametrize("robot", ["a1", "mini_cheetah"])
+def test_foot_velocity_matches_pybullet_link_velocities(robot: str):
+    """The foot velocities derived from the joint and base readings equal those of PyBullet's
+    own link states, within the rounding of its single-precision link frames."""
+    model = load_robot(robot)
+    with PyBulletBackend(model) as backend:
+        backend.reset(
+            stance(model, model.nominal_body_height), base_height=model.nominal_body_height
+        )
+        generator = GaitGenerator(model, GaitParams(body_height=model.nominal_body_height))
+        worst, fastest = 0.0, 0.0
+        for _ in range(ticks(0.8)):
+            state = backend.step(generator.step().q[0])
+            expected = _link_foot_velocities(backend, model)
+            worst = max(worst, float(np.abs(state.foot_velocity - expected).max()))
+            fastest = max(fastest, float(np.abs(expected).max()))
+    assert worst < 2e-6  # [m/s]
+    assert fastest > 0.3  # the swing feet moved: not a trivial zero
+
+
+def _readings(state: RobotState) -> dict[str, np.ndarray]:
+    """Every field of a state, as arrays (reading the lazily converted ones)."""
+    return {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(RobotState)}
+
+
+def test_lazily_converted_fields_equal_values_read_in_their_tick(a1: RobotModel):
+    """q, joint rates and torques, foot contacts and foot velocities are converted when first
+    read: read at once in one backend, and after later ticks, in another thread, after a
+    pickle round trip or dataclasses.replace in a twin backend (bit-identical simulation),
+    they are equal."""
+    import pickle
     import threading
 
-    with PyBulletBackend(a1) as backend:
-        backend.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+    with PyBulletBackend(a1) as eager_backend, PyBulletBackend(a1) as lazy_backend:
+        q0 = stance(a1, STAND_HEIGHT)
+        eager_backend.reset(q0, base_height=STAND_HEIGHT)
+        lazy_backend.reset(q0, base_height=STAND_HEIGHT)
         generator = GaitGenerator(a1, GaitParams())
-        states, eager = [], []
-        for _ in range(ticks(0.4)):
-            states.append(backend.step(generator.step().q[0]))
-            eager.append(backend._foot_velocities())  # read now, from PyBullet
-        read_at_once = states[-1].foot_velocity
-        np.testing.assert_array_equal(read_at_once, eager[-1])
-        assert states[-1].foot_velocity is read_at_once  # converted once, then kept
-        in_thread: list[np.ndarray] = []
-        worker = threading.Thread(target=lambda: in_thread.append(states[5].foot_velocity))
+        eager, lazy = [], []
+        for _ in range(ticks(0.5)):
+            target = generator.step().q[0]
+            eager.append(_readings(eager_backend.step(target)))
+            lazy.append(lazy_backend.step(target))
+        from_thread: dict[int, dict[str, np.ndarray]] = {}
+
+        def read_in_thread() -> None:
+            for k in range(0, len(lazy), 5):
+                from_thread[k] = _readings(lazy[k])
+
+        worker = threading.Thread(target=read_in_thread)
         worker.start()
         worker.join()
-        np.testing.assert_array_equal(in_thread[0], eager[5])
-        for state, expected in zip(states[::7], eager[::7], strict=True):
-            np.testing.assert_array_equal(state.foot_velocity, expected)
-        copy = dataclasses.replace(states[3], body_contact=True)
-        np.testing.assert_array_equal(copy.foot_velocity, eager[3])
-        assert np.abs(np.array(eager)).max() > 0.1  # the feet moved: not a trivial zero
+        for k, state in enumerate(lazy):
+            got = from_thread.get(k) or _readings(state)
+            for name, value in eager[k].items():
+                np.testing.assert_array_equal(got[name], value, err_msg=f"{name}, tick {k}")
+        # Converted once, then kept.
+        assert lazy[-1].foot_velocity is lazy[-1].foot_velocity and lazy[-1].q is lazy[-1].q
+        # A pickled state is a plain RobotState with every value (the UI process gets those).
+        fresh = lazy_backend.step(target)
+        expected = _readings(fresh)
+        copy = pickle.loads(pickle.dumps(fresh))
+        assert type(copy) is RobotState
+        for name, value in _readings(copy).items():
+            np.testing.assert_array_equal(value, expected[name], err_msg=name)
+        replaced = dataclasses.replace(lazy[3], body_contact=True)
+        np.testing.assert_array_equal(replaced.foot_velocity, eager[3]["foot_velocity"])
+        np.testing.assert_array_equal(replaced.q, eager[3]["q"])
+        assert replaced.body_contact
+        assert np.abs(np.array([e["foot_velocity"] for e in eager])).max() > 0.1  # feet moved
+        assert any(e["foot_contact"].any() for e in eager) and not all(
+            e["foot_contact"].all() for e in eager
+        )  # contacts change along the trot
+
+
+def test_a_state_built_from_readings_has_every_field(sim: PyBulletBackend, a1: RobotModel):
+    """The conversion bypasses the dataclass __init__: every field of RobotState is still
+    there, stored or converted on demand."""
+    from gaitlab.backends.pybullet_state import PyBulletState
+
+    sim.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
+    state = sim.step(stance(a1, STAND_HEIGHT))
+    assert isinstance(state, PyBulletState)
+    names = {f.name for f in dataclasses.fields(RobotState)}
+    assert PyBulletState.lazy_fields <= names
+    assert names <= set(vars(state)) | PyBulletState.lazy_fields
+    for name in names - PyBulletState.lazy_fields:
+        assert name in vars(state), name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.q = np.zeros((4, 3))  # type: ignore[misc]
 
 
 def test_feet_slip_on_ice_not_on_ground(a1: RobotModel):

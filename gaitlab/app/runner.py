@@ -53,6 +53,7 @@ from gaitlab.core.feedback import (
 )
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError, ParameterError
+from gaitlab.frozen import frozen_instance
 from gaitlab.realtime import raise_thread_priority
 from gaitlab.robot.generator import GaitGenerator, GaitSample, PreparedParams
 
@@ -336,6 +337,8 @@ class Runner(CommandMethods):
         return ik.q
 
     def _apply_pending(self) -> None:
+        if self._pending is None:  # most ticks; a reference read is atomic, set_params locks
+            return
         with self._pending_lock:
             pending, self._pending = self._pending, None
             since, self._pending_since = self._pending_since, None
@@ -346,6 +349,8 @@ class Runner(CommandMethods):
                 self.last_param_latency = time.perf_counter() - since
 
     def _handle_commands(self) -> None:
+        if self._commands.empty():  # most ticks (one consumer: this thread)
+            return
         while True:
             try:
                 command, arg = self._commands.get_nowait()
@@ -465,12 +470,8 @@ class Runner(CommandMethods):
         self._handle_commands()
         self._apply_pending()
         sample = None
-        if self._mode == RunMode.DISARMED:
-            latest = self._latest
-            q = latest.state.q if latest is not None else self._q_sent
-        elif self._mode == RunMode.STANDING_UP:
-            q = self._stand_up_target()
-        elif self._mode in (RunMode.RUNNING, RunMode.PAUSING):
+        mode = self._mode
+        if mode is RunMode.RUNNING or mode is RunMode.PAUSING:
             self._advance_ramp()
             if self._feedback_on:
                 self._update_feedback()
@@ -479,26 +480,33 @@ class Runner(CommandMethods):
             if self._ramp == 0.0 and self._ramp_target == 0.0:
                 self._set_mode(RunMode.PAUSED)
                 self._held = q
+        elif mode is RunMode.DISARMED:
+            latest = self._latest
+            q = latest.state.q if latest is not None else self._q_sent
+        elif mode is RunMode.STANDING_UP:
+            q = self._stand_up_target()
         else:
             q = self._q_sent
-            if self._mode == RunMode.PAUSED:
+            if mode is RunMode.PAUSED:
                 q = self._paused_target()
         state = self.backend.step(q)
         if sample is not None:
             # Backend time, the status line's t: plots and the status agree.
             self._history.append((state.t, sample.phase[0]))
-        x, y = float(state.base_position[0]), float(state.base_position[1])
-        self._path_length += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
-        self._last_xy = (x, y)  # floats: numpy costs more than the arithmetic here
+        # Python floats: numpy scalars cost more than the arithmetic here.
+        x, y, z = state.base_position.tolist()
+        last_x, last_y = self._last_xy
+        self._path_length += math.hypot(x - last_x, y - last_y)
+        self._last_xy = (x, y)
         self._q_sent = q
         self._tick += 1
         if (
-            self._mode == RunMode.STANDING_UP
+            self._mode is RunMode.STANDING_UP
             and self._tick - self._stand_tick0 >= self._stand_ticks
         ):
             # A pause during the stand-up takes effect now: the stride stays at zero.
             self._set_mode(RunMode.RUNNING if self._ramp_target > 0.0 else RunMode.PAUSING)
-        fall = self._detect_fall(state)
+        fall = self._detect_fall(state, z) if self.backend.has_physics else None
         if fall and self._fall is None and self._mode is not RunMode.DISARMED:
             self._fall = fall
             self._set_mode(RunMode.FALLEN)
@@ -610,23 +618,24 @@ class Runner(CommandMethods):
         return self._stance_pose(height)
 
     def _safe_target(self, sample: GaitSample) -> np.ndarray:
-        ok = (sample.reachable & sample.within_limits)[0]
-        if ok.all():
+        # One robot: (1, 4) flags. all() over lists: numpy's reductions cost several times
+        # more in a loop whose caches the physics step has just flushed.
+        if all(sample.reachable[0].tolist()) and all(sample.within_limits[0].tolist()):
             return sample.q[0]
+        ok = (sample.reachable & sample.within_limits)[0]
         self._ik_failures += 1
         return np.where(ok[:, None], sample.q[0], self._q_sent)
 
-    def _detect_fall(self, state: RobotState) -> str | None:
-        if not self.backend.has_physics:
-            return None
-        _, x, y, _ = state.base_orientation
+    def _detect_fall(self, state: RobotState, height: float) -> str | None:
+        """Why the robot in ``state`` has fallen, or None (``height``: of its body origin [m])."""
+        _, x, y, _ = state.base_orientation.tolist()
         # cos(angle between body z and world z) = 1 - 2 (x^2 + y^2). A roll or a pitch beyond
         # the limit tilts the body z axis at least that much, so this also catches both.
         if 1.0 - 2.0 * (x * x + y * y) < _COS_MAX_TILT:
             roll, pitch, _ = state.rpy
             return f"tilted: roll {math.degrees(roll):.0f} deg, pitch {math.degrees(pitch):.0f} deg"
-        if state.base_position[2] < FALL_MIN_HEIGHT_FRACTION * self._body_height:
-            return f"body too low: {state.base_position[2]:.3f} m"
+        if height < FALL_MIN_HEIGHT_FRACTION * self._body_height:
+            return f"body too low: {height:.3f} m"
         if state.body_contact:
             return "body touching the ground"
         return None
@@ -638,23 +647,28 @@ class Runner(CommandMethods):
     def _publish(
         self, sample: GaitSample | None, state: RobotState, *, error: str | None
     ) -> RunnerSnapshot:
-        snap = RunnerSnapshot(
-            tick=self._tick,
-            t=state.t,
-            mode=self._mode,
-            params=self.generator.prepared.params[0],
-            sample=sample,
-            q_target=self._q_sent,
-            state=state,
-            overruns=self._overruns,
-            tick_rate=self._rate,
-            ik_failures=self._ik_failures,
-            amplitude=_mean_amplitude(self.generator.amplitude),
-            fall=self._fall,
-            error=error or self._command_error or self._feedback_error(),
-            feedback=self._feedback,
-            path_length=self._path_length,
-            jitter_p99=self._jitter_p99,
+        # Every field, without the dataclass __init__ (a third of the runner's own work per tick
+        # went there; tests/test_runner_snapshots.py checks that no field is left out).
+        snap = frozen_instance(
+            RunnerSnapshot,
+            {
+                "tick": self._tick,
+                "t": state.t,
+                "mode": self._mode,
+                "params": self.generator.prepared.params[0],
+                "sample": sample,
+                "q_target": self._q_sent,
+                "state": state,
+                "overruns": self._overruns,
+                "tick_rate": self._rate,
+                "ik_failures": self._ik_failures,
+                "amplitude": _mean_amplitude(self.generator.amplitude),
+                "fall": self._fall,
+                "error": error or self._command_error or self._feedback_error(),
+                "feedback": self._feedback,
+                "path_length": self._path_length,
+                "jitter_p99": self._jitter_p99,
+            },
         )
         self._latest = snap
         if self.on_tick is not None:

@@ -173,6 +173,9 @@ class Backend(ABC):
         q = np.asarray(q_target, dtype=float)
         if q.shape != (NUM_LEGS, JOINTS_PER_LEG):
             raise BackendError(f"joint targets: expected shape (4, 3), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        # A sum of Python floats is NaN or infinite when a term is (cheaper than a numpy
+        # reduction in the control loop); only then is the exact test needed (finite values
+        # can overflow the sum).
+        if not math.isfinite(sum(q.ravel().tolist())) and not np.isfinite(q).all():
             raise BackendError("joint targets: NaN or infinite values are never sent")
         return q

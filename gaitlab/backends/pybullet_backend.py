@@ -11,8 +11,9 @@ targets (PyBullet's ``POSITION_CONTROL`` motors, torque capped at the URDF effor
 
 Frames: PyBullet places a multibody's base by its *centre of mass frame* (the URDF inertial origin,
 rotated to the principal axes of inertia). :class:`RobotState` reports the *body link origin*, so
-positions, orientations and velocities are converted between the two here. Quaternions are
-x, y, z, w in PyBullet and w, x, y, z in gaitlab.
+positions, orientations and velocities are converted between the two
+(:func:`~gaitlab.backends.pybullet_state.body_origin_state`). Quaternions are x, y, z, w in
+PyBullet and w, x, y, z in gaitlab.
 
 Friction: Bullet combines the friction of two touching bodies by multiplying them. Every robot link
 is given a lateral friction of :data:`ROBOT_LATERAL_FRICTION` = 1, so ``ground_friction`` is the
@@ -24,36 +25,40 @@ carries a normal force; :data:`FOOT_CONTACT_MARGIN` explains the one exception.
 Nothing is random: the simulation is deterministic (PyBullet DIRECT with deterministic overlapping
 pairs), so equal inputs give bit-identical states in two backends.
 
-PyBullet's own console output (its build banner, ``argv[0]=``, the URDF importer's ``b3Warning``
-and ``b3Error`` lines, written by C code straight to the process's stdout) is captured while
-PyBullet is imported, started and loads the robot: a failed load becomes one
-:class:`~gaitlab.backends.base.BackendError` that quotes PyBullet's reason, a successful one
-keeps the lines in :attr:`PyBulletBackend.load_messages`. Mesh files the URDF names are looked
-for first, the way PyBullet looks for them, so that a missing mesh is reported with its file
-and link instead of PyBullet's "Cannot load URDF file".
+PyBullet's console output is captured while it loads the robot, and the URDF's meshes are
+checked first (:mod:`gaitlab.backends.pybullet_loading`). The readings of a tick become a
+:class:`RobotState` in :mod:`gaitlab.backends.pybullet_state`, which converts what most ticks
+never read only when it is read.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import functools
 import math
-import os
-import re
-import sys
-import tempfile
-import xml.etree.ElementTree as ET
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gaitlab.backends.base import Backend, BackendError, RobotState
-from gaitlab.core.jit import ensure_compiled
-from gaitlab.core.kernels import point_velocities
-from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
+from gaitlab.backends.pybullet_loading import (
+    console_captured,
+    import_pybullet,
+    mesh_problems,
+    pybullet_errors,
+)
+from gaitlab.backends.pybullet_state import (
+    LegTables,
+    PyBulletState,
+    body_origin_state,
+    compose,
+    invert,
+    joint_arrays,
+)
+from gaitlab.core.jit import ensure_entry
+from gaitlab.core.leg_velocity import foot_point_velocities
+from gaitlab.core.legs import NUM_LEGS
 from gaitlab.robot.model import RobotModel
 
 __all__ = [
@@ -108,161 +113,8 @@ _CONTACT_NORMAL_FORCE = 9  # index of normalForce in a getContactPoints() tuple
 _JOINT_NAME = 1  # index of jointName in a getJointInfo() tuple
 _JOINT_TYPE = 2  # index of jointType in a getJointInfo() tuple
 _LINK_NAME = 12  # index of linkName in a getJointInfo() tuple
-_JOINT_POSITION = 0  # index of jointPosition in a getJointStates() tuple
-_JOINT_VELOCITY = 1  # index of jointVelocity in a getJointStates() tuple
-_JOINT_MOTOR_TORQUE = 3  # index of appliedJointMotorTorque in a getJointStates() tuple
-_LINK_COM_POSITION = 0  # index of linkWorldPosition (centre of mass) in a getLinkStates() tuple
-_LINK_FRAME_POSITION = 4  # index of worldLinkFramePosition in a getLinkStates() tuple
-_LINK_FRAME_ORIENTATION = 5  # index of worldLinkFrameOrientation (x, y, z, w)
-_LINK_LINEAR_VELOCITY = 6  # index of worldLinkLinearVelocity (centre of mass)
-_LINK_ANGULAR_VELOCITY = 7  # index of worldLinkAngularVelocity
 _INERTIAL_POSITION = 3  # index of the local inertial position in a getDynamicsInfo() tuple
 _INERTIAL_ORIENTATION = 4  # index of the local inertial orientation in a getDynamicsInfo() tuple
-
-
-MESH_FORMATS = (".dae", ".stl", ".obj", ".cdf")
-"""Mesh file extensions PyBullet's URDF importer reads (case-insensitive)."""
-
-
-def _flush_c_stdio() -> None:
-    """Flush the C library's stdio buffers (PyBullet prints with printf)."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None).fflush(None)
-
-
-@contextlib.contextmanager
-def _console_captured() -> Iterator[list[str]]:
-    """Capture what anything in the process writes to file descriptors 1 and 2 meanwhile.
-
-    Yields a list that holds the captured lines once the block has ended. Without usable
-    descriptors 1 and 2 (no console) nothing is captured.
-    """
-    lines: list[str] = []
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    try:
-        saved = (os.dup(1), os.dup(2))
-    except OSError:
-        yield lines
-        return
-    with tempfile.TemporaryFile() as sink:
-        try:
-            os.dup2(sink.fileno(), 1)
-            os.dup2(sink.fileno(), 2)
-            yield lines
-        finally:
-            _flush_c_stdio()
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
-            sink.seek(0)
-            lines.extend(sink.read().decode(errors="replace").splitlines())
-
-
-_B3_TAG = re.compile(r"b3(Error|Warning|Printf)(\[[^\]]*\])?:")
-
-
-def _pybullet_errors(lines: list[str]) -> str:
-    """PyBullet's b3Error messages in ``lines``, as one line ("" if none)."""
-    parts = _B3_TAG.split("\n".join(lines))
-    # parts: text, kind, location, text, kind, location, text, ...
-    errors = [parts[i + 2] for i in range(1, len(parts) - 2, 3) if parts[i] == "Error"]
-    return " ".join(" ".join(errors).split())
-
-
-def _mesh_problems(urdf: Path) -> list[str]:
-    """The meshes of ``urdf`` PyBullet would not find or not read, one description each.
-
-    Searched as PyBullet's ``UrdfFindMeshFile`` does: a ``package://`` or ``model://`` prefix
-    is dropped, then the name is tried below the URDF's directory and every directory above it,
-    below the working directory, its parent and grandparent, and as it stands.
-    """
-    try:
-        root = ET.parse(urdf).getroot()
-    except (ET.ParseError, OSError):
-        return []  # PyBullet's own parse will say what is wrong
-    directory = urdf.resolve().parent
-    cwd = Path.cwd()
-    bases = [directory, *directory.parents, cwd, cwd.parent, cwd.parent.parent]
-    problems = []
-    for link in root.iter("link"):
-        for kind in ("visual", "collision"):
-            for mesh in link.findall(f"{kind}/geometry/mesh"):
-                name = mesh.get("filename", "")
-                where = f"link '{link.get('name')}' {kind}"
-                if len(name) <= 4 or not name.lower().endswith(MESH_FORMATS):
-                    problems.append(
-                        f"'{name}' ({where}): PyBullet reads only {', '.join(MESH_FORMATS)} meshes"
-                    )
-                    continue
-                relative = re.sub(r"^(package|model)://", "", name)
-                if not any((base / relative).is_file() for base in bases):
-                    problems.append(f"'{name}' ({where}) not found")
-    return problems
-
-
-def _import_pybullet() -> tuple[Any, Any, Any]:
-    """pybullet, pybullet_data and BulletClient, or a BackendError saying how to get them."""
-    try:
-        with _console_captured():  # the build-time banner
-            import pybullet
-        import pybullet_data
-        from pybullet_utils.bullet_client import BulletClient
-    except ImportError as exc:
-        raise BackendError(
-            f"the simulation backend needs PyBullet, which cannot be imported ({exc}); "
-            "install it with: pip install pybullet"
-        ) from exc
-    return pybullet, pybullet_data, BulletClient
-
-
-Vector = tuple[float, float, float]
-Quaternion = tuple[float, float, float, float]
-"""x, y, z, w as in PyBullet."""
-
-
-def _quat_multiply(a: Quaternion, b: Quaternion) -> Quaternion:
-    """Hamilton product a * b of x, y, z, w quaternions (double precision; PyBullet's own
-    ``multiplyTransforms`` works in single precision)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
-
-
-def _quat_rotate(q: Quaternion, v: Vector) -> Vector:
-    """The vector v rotated by the unit quaternion q (x, y, z, w)."""
-    x, y, z, w = q
-    vx, vy, vz = v
-    tx, ty, tz = 2 * (y * vz - z * vy), 2 * (z * vx - x * vz), 2 * (x * vy - y * vx)
-    return (
-        vx + w * tx + y * tz - z * ty,
-        vy + w * ty + z * tx - x * tz,
-        vz + w * tz + x * ty - y * tx,
-    )
-
-
-def _compose(
-    position_a: Vector, orientation_a: Quaternion, position_b: Vector, orientation_b: Quaternion
-) -> tuple[Vector, Quaternion]:
-    """The pose T_a * T_b, poses as (position, x-y-z-w quaternion)."""
-    r = _quat_rotate(orientation_a, position_b)
-    position = (position_a[0] + r[0], position_a[1] + r[1], position_a[2] + r[2])
-    return position, _quat_multiply(orientation_a, orientation_b)
-
-
-def _invert(position: Vector, orientation: Quaternion) -> tuple[Vector, Quaternion]:
-    """The pose T^-1, pose as (position, x-y-z-w quaternion)."""
-    x, y, z, w = orientation
-    inverse = (-x, -y, -z, w)
-    r = _quat_rotate(inverse, position)
-    return (-r[0], -r[1], -r[2]), inverse
 
 
 def _positive(name: str, value: float) -> float:
@@ -354,7 +206,7 @@ class PyBulletBackend(Backend):
         """(4, 3) torque cap of each joint motor [N m] (URDF limit, or the fallback)."""
         self.effort_limits.setflags(write=False)
 
-        problems = _mesh_problems(model.urdf_path)
+        problems = mesh_problems(model.urdf_path)
         if problems:
             more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
             raise BackendError(
@@ -364,7 +216,7 @@ class PyBulletBackend(Backend):
                 + f" (looked below {model.urdf_path.resolve().parent} and the directories "
                 "above it)"
             )
-        pybullet, pybullet_data, bullet_client = _import_pybullet()
+        pybullet, pybullet_data, bullet_client = import_pybullet()
         self._pb = pybullet
         mode = pybullet.GUI if gui else pybullet.DIRECT
         where = " with a GUI (one per process, needs a display)" if gui else ""
@@ -372,7 +224,7 @@ class PyBulletBackend(Backend):
         """What PyBullet printed while it started and loaded the robot (its b3Warning lines
         about the URDF, for instance), one string per line."""
         try:
-            with _console_captured() as printed:
+            with console_captured() as printed:
                 client = bullet_client(connection_mode=mode)
         except pybullet.error as exc:
             raise BackendError(f"cannot start PyBullet{where}: {exc}") from exc
@@ -406,7 +258,7 @@ class PyBulletBackend(Backend):
             raise BackendError(f"PyBullet cannot load the ground {plane_path}: {exc}") from exc
         printed: list[str] = []
         try:
-            with _console_captured() as printed:
+            with console_captured() as printed:
                 self._robot = pb.loadURDF(
                     str(model.urdf_path),
                     basePosition=(0.0, 0.0, 1.0),
@@ -414,7 +266,7 @@ class PyBulletBackend(Backend):
                     physicsClientId=cid,
                 )
         except pb.error as exc:
-            reason = _pybullet_errors(printed)
+            reason = pybullet_errors(printed)
             raise BackendError(
                 f"{model.urdf_path}: PyBullet cannot load the URDF of {model.name}: {exc}"
                 + (f" ({reason})" if reason else "")
@@ -472,20 +324,18 @@ class PyBulletBackend(Backend):
             tuple(dynamics[_INERTIAL_POSITION]),
             tuple(dynamics[_INERTIAL_ORIENTATION]),
         )
-        self._com_to_link = _invert(*self._link_to_com)
+        self._com_to_link = invert(*self._link_to_com)
 
         # The hot path: bound once (BulletClient would build a partial on every call).
         bind = functools.partial
-        self._motor_kwargs = {
-            "forces": self.effort_limits.ravel().tolist(),
-            "positionGains": [self.position_gain] * len(names),
-            "velocityGains": [self.velocity_gain] * len(names),
-        }
         self._set_motors = bind(
             pb.setJointMotorControlArray,
             robot,
             self._joint_indices,
             pb.POSITION_CONTROL,
+            forces=self.effort_limits.ravel().tolist(),
+            positionGains=[self.position_gain] * len(names),
+            velocityGains=[self.velocity_gain] * len(names),
             physicsClientId=cid,
         )
         self._step_simulation = bind(pb.stepSimulation, physicsClientId=cid)
@@ -497,18 +347,8 @@ class PyBulletBackend(Backend):
         self._get_contacts = bind(
             pb.getContactPoints, bodyA=robot, bodyB=self._plane, physicsClientId=cid
         )
-        # Feet: the knee's child link carries the foot point (model.chains.foot_offset).
-        self._get_shank_states = bind(
-            pb.getLinkStates,
-            robot,
-            self._joint_indices[JOINTS_PER_LEG - 1 :: JOINTS_PER_LEG],
-            computeLinkVelocity=1,
-            computeForwardKinematics=1,
-            physicsClientId=cid,
-        )
-        ensure_compiled()  # the foot velocity kernel
-        self._foot_offset = np.asarray(model.chains.foot_offset, dtype=float)
-        self._foot_drop = np.outer(np.asarray(model.foot_radius, dtype=float), (0.0, 0.0, 1.0))
+        ensure_entry(foot_point_velocities)
+        self._legs = LegTables.of(model.chains, np.asarray(model.foot_radius))
 
     # ------------------------------------------------------------------ public API
 
@@ -552,7 +392,7 @@ class PyBulletBackend(Backend):
 
     def _reset(self, pb: Any, q: np.ndarray, height: float) -> RobotState:
         cid, robot = self._cid, self._robot
-        com_position, com_orientation = _compose(
+        com_position, com_orientation = compose(
             (0.0, 0.0, height), (0.0, 0.0, 0.0, 1.0), *self._link_to_com
         )
         pb.resetBasePositionAndOrientation(
@@ -561,7 +401,7 @@ class PyBulletBackend(Backend):
         pb.resetBaseVelocity(robot, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=cid)
         for index, angle in zip(self._joint_indices, q.ravel().tolist(), strict=True):
             pb.resetJointState(robot, index, angle, 0.0, physicsClientId=cid)
-        self._set_motors(targetPositions=q.ravel().tolist(), **self._motor_kwargs)
+        self._set_motors(targetPositions=q.ravel().tolist())
         pb.performCollisionDetection(physicsClientId=cid)  # drop the old pose's contacts
         self._physics_steps = 0
         return self._read_state()
@@ -578,7 +418,7 @@ class PyBulletBackend(Backend):
         if self._state is None:
             raise BackendError("call reset() before step()")
         try:
-            self._set_motors(targetPositions=q.ravel().tolist(), **self._motor_kwargs)
+            self._set_motors(targetPositions=q.ravel().tolist())
             for _ in range(self.physics_substeps):
                 self._step_simulation()
             self._physics_steps += self.physics_substeps
@@ -642,25 +482,30 @@ class PyBulletBackend(Backend):
         return position + self.model.forward_kinematics(q) @ rotation.T
 
     def _read_state(self) -> RobotState:
-        com_position, com_orientation = self._get_base_pose()
-        position, orientation = _compose(com_position, com_orientation, *self._com_to_link)
-        (vx, vy, vz), (wx, wy, wz) = self._get_base_velocity()
-        # Velocity of the body origin, a point of the rigid base: v_com + omega x r.
-        rx, ry, rz = (a - b for a, b in zip(position, com_position, strict=True))
-        velocity = (vx + wy * rz - wz * ry, vy + wz * rx - wx * rz, vz + wx * ry - wy * rx)
-
-        # One array for the three joint readings (one conversion instead of three); the
-        # transposed reshape copies it into three contiguous (4, 3) blocks.
-        joints = np.array(
-            [
-                (joint[_JOINT_POSITION], joint[_JOINT_VELOCITY], joint[_JOINT_MOTOR_TORQUE])
-                for joint in self._get_joint_states()
-            ]
+        """The state now: four PyBullet queries, converted as little as the tick needs (the
+        base pose and velocity and the contacts here, the rest when read: PyBulletState)."""
+        base = body_origin_state(
+            self._get_base_pose(), self._get_base_velocity(), self._com_to_link
         )
-        q, qd, tau = joints.T.reshape(3, NUM_LEGS, JOINTS_PER_LEG)
+        joint_states = self._get_joint_states()
+        foot_contact, body_contact = self._contacts(base, joint_states)
+        return PyBulletState.from_readings(
+            t=self._physics_steps * self.physics_timestep,
+            base=base,
+            foot_contact=foot_contact,
+            body_contact=body_contact,
+            joint_states=joint_states,
+            legs=self._legs,
+        )
 
-        x, y, z, w = orientation
-        foot_contact = np.zeros(NUM_LEGS, dtype=bool)
+    def _contacts(
+        self, base: tuple[float, ...], joint_states: tuple[tuple[Any, ...], ...]
+    ) -> tuple[list[bool], bool]:
+        """4 flags, feet touching the ground, and whether another link does, from the contact points
+        between the robot and the plane that carry a load (``base``: the body origin state of
+        :func:`body_origin_state`, ``joint_states`` the joint reading, used only for a point on a
+        link other than a foot, see :data:`FOOT_CONTACT_MARGIN`)."""
+        foot_contact = [False] * NUM_LEGS
         elsewhere: list[tuple[float, float, float]] = []
         foot_of_link = self._foot_of_link
         for point in self._get_contacts():
@@ -673,7 +518,8 @@ class PyBulletBackend(Backend):
                 foot_contact[leg] = True
         body_contact = False
         if elsewhere:  # rare on most robots: only then are the feet located
-            feet = self._feet_in_world(q, np.array(position), (w, x, y, z))
+            q = joint_arrays(joint_states)[0]
+            feet = self._feet_in_world(q, np.array(base[0:3]), base[3:7])
             for point in elsewhere:
                 distance = np.linalg.norm(feet - np.asarray(point), axis=1)
                 leg = int(np.argmin(distance))
@@ -681,77 +527,4 @@ class PyBulletBackend(Backend):
                     foot_contact[leg] = True
                 else:
                     body_contact = True
-
-        # One conversion for the four base vectors (views of one (13,) array), not four.
-        base = np.array((*position, w, x, y, z, *velocity, wx, wy, wz))
-        return _PyBulletState(
-            t=self._physics_steps * self.physics_timestep,
-            q=q,
-            base_position=base[0:3],
-            base_orientation=base[3:7],
-            base_linear_velocity=base[7:10],
-            base_angular_velocity=base[10:13],
-            foot_contact=foot_contact,
-            body_contact=body_contact,
-            joint_velocity=qd,
-            joint_torque=tau,
-        ).defer_foot_velocity(self._get_shank_states(), self._foot_offset, self._foot_drop)
-
-    def _foot_velocities(self) -> np.ndarray:
-        """(4, 3) world velocity of each foot's lowest point [m/s], read now (see
-        :func:`_foot_velocities_from`)."""
-        return _foot_velocities_from(self._get_shank_states(), self._foot_offset, self._foot_drop)
-
-
-def _foot_velocities_from(
-    shank_states: tuple[tuple[Any, ...], ...], offset: np.ndarray, drop: np.ndarray
-) -> np.ndarray:
-    """(4, 3) world velocity of each foot's lowest point [m/s] (the contact point), from the
-    shank links' ``getLinkStates`` readings.
-
-    The shank is a rigid body: v = v_com + omega x (p - p_com), with p the foot centre
-    (shank frame + ``offset``) lowered by the foot radius (``drop``) along world z. A rolling
-    foot then shows no slip even though its centre moves.
-    """
-    # One (4, 16) array (LINK_* columns of gaitlab.core.kernels), then one kernel call: the
-    # numpy version (two np.cross, two np.stack, five conversions) cost more than the PyBullet
-    # calls themselves.
-    links = np.array(
-        [
-            s[_LINK_COM_POSITION]
-            + s[_LINK_FRAME_POSITION]
-            + s[_LINK_FRAME_ORIENTATION]
-            + s[_LINK_LINEAR_VELOCITY]
-            + s[_LINK_ANGULAR_VELOCITY]
-            for s in shank_states
-        ]
-    )
-    velocity = np.empty((NUM_LEGS, 3))
-    point_velocities(links, offset, drop, velocity)
-    return velocity
-
-
-class _PyBulletState(RobotState):
-    """A :class:`RobotState` whose ``foot_velocity`` is converted from the PyBullet readings of
-    its own tick when first read (most ticks nobody reads it: only the gait-quality metrics do).
-
-    Only the conversion is deferred, never the query: the raw readings are taken in the tick
-    (immutable tuples), so a reader in any thread, at any later time, gets the value of that
-    tick, equal to the eager one (tests/test_pybullet_backend.py). ``dataclasses.replace``
-    gives an ordinary state with the value filled in.
-    """
-
-    def defer_foot_velocity(
-        self, shank_states: tuple[tuple[Any, ...], ...], offset: np.ndarray, drop: np.ndarray
-    ) -> _PyBulletState:
-        """Drop the placeholder ``foot_velocity`` so that the lazy property below answers."""
-        # object.* bypasses the frozen dataclass's guards: this runs once, before the state
-        # is handed out.
-        object.__setattr__(self, "_shank_states", (shank_states, offset, drop))
-        object.__delattr__(self, "foot_velocity")
-        return self
-
-    @functools.cached_property
-    def foot_velocity(self) -> np.ndarray | None:  # type: ignore[override]
-        """(4, 3) velocity of each foot's lowest point in the world frame [m/s]."""
-        return _foot_velocities_from(*self.__dict__["_shank_states"])
+        return foot_contact, body_contact

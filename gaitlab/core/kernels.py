@@ -47,7 +47,6 @@ __all__ = [
     "cpg_substeps",
     "generator_tick",
     "map_feet",
-    "point_velocities",
     "tick",
 ]
 
@@ -306,48 +305,6 @@ def map_feet(phase, mapping, amplitude, feet):  # pragma: no cover - compiled
                 feet[b, leg, k] = out[0, leg, OUT_FEET + k]
 
 
-LINK_COM = 0  # 3 columns: centre of mass, world frame [m]
-LINK_FRAME = 3  # 3 columns: link frame origin, world frame [m]
-LINK_QUAT = 6  # 4 columns: link frame orientation, x y z w
-LINK_VELOCITY = 10  # 3 columns: centre of mass velocity, world frame [m/s]
-LINK_OMEGA = 13  # 3 columns: angular velocity, world frame [rad/s]
-LINK_COLUMNS = 16
-
-
-@kernel()
-def point_velocities(links, offset, drop, velocity):  # pragma: no cover - compiled
-    """World velocity [m/s] of a point fixed in each of L rigid links, into velocity (L, 3).
-
-    The point is ``offset`` (L, 3) in the link frame, then moved by ``drop`` (L, 3) in the
-    world frame (a foot centre lowered by the foot radius: its contact point); ``links`` (L, 16)
-    holds each link's state (columns ``LINK_*``). v = v_com + ω × (p - p_com), with the offset
-    rotated by the link's unit quaternion: R f = f + 2 (w (u × f) + u × (u × f)), u = (x, y, z).
-    """
-    for k in range(links.shape[0]):
-        x = links[k, LINK_QUAT]
-        y = links[k, LINK_QUAT + 1]
-        z = links[k, LINK_QUAT + 2]
-        w = links[k, LINK_QUAT + 3]
-        f0 = offset[k, 0]
-        f1 = offset[k, 1]
-        f2 = offset[k, 2]
-        ux = y * f2 - z * f1
-        uy = z * f0 - x * f2
-        uz = x * f1 - y * f0
-        px = links[k, LINK_FRAME] + (f0 + 2.0 * (w * ux + (y * uz - z * uy))) - drop[k, 0]
-        py = links[k, LINK_FRAME + 1] + (f1 + 2.0 * (w * uy + (z * ux - x * uz))) - drop[k, 1]
-        pz = links[k, LINK_FRAME + 2] + (f2 + 2.0 * (w * uz + (x * uy - y * ux))) - drop[k, 2]
-        dx = px - links[k, LINK_COM]
-        dy = py - links[k, LINK_COM + 1]
-        dz = pz - links[k, LINK_COM + 2]
-        ox = links[k, LINK_OMEGA]
-        oy = links[k, LINK_OMEGA + 1]
-        oz = links[k, LINK_OMEGA + 2]
-        velocity[k, 0] = links[k, LINK_VELOCITY] + (oy * dz - oz * dy)
-        velocity[k, 1] = links[k, LINK_VELOCITY + 1] + (oz * dx - ox * dz)
-        velocity[k, 2] = links[k, LINK_VELOCITY + 2] + (ox * dy - oy * dx)
-
-
 generator_tick = kernel()(_tick)
 """The tick kernel for small batches (one thread)."""
 generator_tick_parallel = kernel(parallel=True, name="_tick_parallel")(_tick)
@@ -388,13 +345,7 @@ def _substeps_signature(nb):  # type: ignore[no-untyped-def]
 
 
 # Read-only input types accept writable arrays too (numba converts mutable to read-only).
-def _point_velocities_signature(nb):  # type: ignore[no-untyped-def]
-    t = nb.types
-    f2 = t.Array(t.float64, 2, "C", readonly=True)
-    return t.void(f2, f2, f2, t.Array(t.float64, 2, "C"))
 
-
-register_entry(point_velocities, _point_velocities_signature)
 register_entry(cpg_substeps, _substeps_signature)
 
 

@@ -1,0 +1,134 @@
+"""Loading a robot into PyBullet: importing PyBullet, capturing its console, checking meshes.
+
+PyBullet's own console output (its build banner, ``argv[0]=``, the URDF importer's ``b3Warning``
+and ``b3Error`` lines, written by C code straight to the process's stdout) is captured while
+PyBullet is imported, started and loads the robot (:func:`console_captured`): a failed load
+becomes one :class:`~gaitlab.backends.base.BackendError` that quotes PyBullet's reason
+(:func:`pybullet_errors`), a successful one keeps the lines in
+:attr:`~gaitlab.backends.pybullet_backend.PyBulletBackend.load_messages`. Mesh files the URDF
+names are looked for first, the way PyBullet looks for them (:func:`mesh_problems`), so that a
+missing mesh is reported with its file and link instead of PyBullet's "Cannot load URDF file".
+
+Nothing here imports PyBullet at module import time: :func:`import_pybullet` does, when a
+backend is built.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import re
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from gaitlab.backends.base import BackendError
+
+__all__ = [
+    "MESH_FORMATS",
+    "console_captured",
+    "import_pybullet",
+    "mesh_problems",
+    "pybullet_errors",
+]
+
+MESH_FORMATS = (".dae", ".stl", ".obj", ".cdf")
+"""Mesh file extensions PyBullet's URDF importer reads (case-insensitive)."""
+
+
+def _flush_c_stdio() -> None:
+    """Flush the C library's stdio buffers (PyBullet prints with printf)."""
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def console_captured() -> Iterator[list[str]]:
+    """Capture what anything in the process writes to file descriptors 1 and 2 meanwhile.
+
+    Yields a list that holds the captured lines once the block has ended. Without usable
+    descriptors 1 and 2 (no console) nothing is captured.
+    """
+    lines: list[str] = []
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    try:
+        saved = (os.dup(1), os.dup(2))
+    except OSError:
+        yield lines
+        return
+    with tempfile.TemporaryFile() as sink:
+        try:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            yield lines
+        finally:
+            _flush_c_stdio()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            sink.seek(0)
+            lines.extend(sink.read().decode(errors="replace").splitlines())
+
+
+_B3_TAG = re.compile(r"b3(Error|Warning|Printf)(\[[^\]]*\])?:")
+
+
+def pybullet_errors(lines: list[str]) -> str:
+    """PyBullet's b3Error messages in ``lines``, as one line ("" if none)."""
+    parts = _B3_TAG.split("\n".join(lines))
+    # parts: text, kind, location, text, kind, location, text, ...
+    errors = [parts[i + 2] for i in range(1, len(parts) - 2, 3) if parts[i] == "Error"]
+    return " ".join(" ".join(errors).split())
+
+
+def mesh_problems(urdf: Path) -> list[str]:
+    """The meshes of ``urdf`` PyBullet would not find or not read, one description each.
+
+    Searched as PyBullet's ``UrdfFindMeshFile`` does: a ``package://`` or ``model://`` prefix
+    is dropped, then the name is tried below the URDF's directory and every directory above it,
+    below the working directory, its parent and grandparent, and as it stands.
+    """
+    try:
+        root = ET.parse(urdf).getroot()
+    except (ET.ParseError, OSError):
+        return []  # PyBullet's own parse will say what is wrong
+    directory = urdf.resolve().parent
+    cwd = Path.cwd()
+    bases = [directory, *directory.parents, cwd, cwd.parent, cwd.parent.parent]
+    problems = []
+    for link in root.iter("link"):
+        for kind in ("visual", "collision"):
+            for mesh in link.findall(f"{kind}/geometry/mesh"):
+                name = mesh.get("filename", "")
+                where = f"link '{link.get('name')}' {kind}"
+                if len(name) <= 4 or not name.lower().endswith(MESH_FORMATS):
+                    problems.append(
+                        f"'{name}' ({where}): PyBullet reads only {', '.join(MESH_FORMATS)} meshes"
+                    )
+                    continue
+                relative = re.sub(r"^(package|model)://", "", name)
+                if not any((base / relative).is_file() for base in bases):
+                    problems.append(f"'{name}' ({where}) not found")
+    return problems
+
+
+def import_pybullet() -> tuple[Any, Any, Any]:
+    """pybullet, pybullet_data and BulletClient, or a BackendError saying how to get them."""
+    try:
+        with console_captured():  # the build-time banner
+            import pybullet
+        import pybullet_data
+        from pybullet_utils.bullet_client import BulletClient
+    except ImportError as exc:
+        raise BackendError(
+            f"the simulation backend needs PyBullet, which cannot be imported ({exc}); "
+            "install it with: pip install pybullet"
+        ) from exc
+    return pybullet, pybullet_data, BulletClient
