@@ -84,6 +84,19 @@ def test_parameters_commands_and_refusals_cross_the_boundary(kinematic):
         kinematic.submit("pause")
 
 
+def test_closing_while_the_control_process_starts_ends_it(a1_model):
+    """A start that fails early (`gaitlab serve` on a port in use) closes a control process
+    that is still starting: it is ended, not asked over the channel (which would wait up to
+    two minutes for the start)."""
+    control = ControlProcess(ControlConfig("a1", GaitParams(), backend="kinematic"), a1_model)
+    control.start()
+    process = control._process
+    assert process is not None and not control._ready.is_set()
+    control.close()
+    assert not process.is_alive()
+    control.close()  # idempotent
+
+
 def test_the_control_process_froze_its_heap_and_reports_its_gc_pauses(kinematic):
     """A full garbage collection of the control process's heap (numba, the model, the
     backend) held every thread there for ~130 ms, long enough to lose a serial link: the heap

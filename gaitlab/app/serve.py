@@ -97,6 +97,10 @@ def run_serve(args: argparse.Namespace) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     if not 0 <= args.port <= 65535:
         raise GaitlabError(f"--port: {args.port} is not a port number")
+    if args.port:
+        from gaitlab.app.web.viser_guard import check_port
+
+        check_port(args.host, args.port)  # a port in use: say so before anything starts
     library = PresetLibrary()
     preset = library.resolve(args.preset)
     model = load_robot(args.robot)

@@ -252,8 +252,11 @@ class ControlProcess(CommandMethods):
         if process is None:
             return
         if conn is not None and process.is_alive():
-            with contextlib.suppress(GaitlabError):
-                self._call(Op.SHUTDOWN, None, timeout=5.0)
+            if self._ready.is_set():
+                with contextlib.suppress(GaitlabError):
+                    self._call(Op.SHUTDOWN, None, timeout=5.0)
+            else:  # still starting (a request would wait for the start): SIGTERM ends it
+                process.terminate()
         process.join(timeout=5.0)
         if process.is_alive():
             log.warning("control process did not exit: terminating it")
