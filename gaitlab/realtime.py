@@ -40,14 +40,19 @@ def raise_thread_priority(rt_priority: int, niceness: int) -> str:
     return "none"
 
 
-def freeze_heap() -> None:
+def freeze_heap() -> int:
     """Collect once, then move every object alive into the collector's permanent generation
     (:func:`gc.freeze`): later collections walk only what was allocated since, so a full one
     takes well under a millisecond instead of a hundred. Call it once a process has built what
     it keeps (modules, model, backend), before its real-time work starts; objects frozen are
-    never freed, so this is for long-lived processes, not for libraries."""
+    never freed, so this is for long-lived processes, not for libraries.
+
+    Returns the number of objects frozen. (Ask here, once: :func:`gc.get_freeze_count` walks
+    the whole permanent generation, ~15 ms with the GIL held for a control process's heap;
+    called at 50 Hz it made 45 % of the control ticks late.)"""
     gc.collect()
     gc.freeze()
+    return gc.get_freeze_count()
 
 
 class GcPauses:
@@ -65,11 +70,6 @@ class GcPauses:
     def uninstall(self) -> None:
         with contextlib.suppress(ValueError):
             gc.callbacks.remove(self._callback)
-
-    @staticmethod
-    def frozen() -> int:
-        """Objects in the permanent generation (:func:`freeze_heap`)."""
-        return gc.get_freeze_count()
 
     def _callback(self, phase: str, _info: dict[str, int]) -> None:
         if phase == "start":

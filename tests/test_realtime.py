@@ -18,9 +18,9 @@ def test_a_frozen_heap_is_out_of_the_collectors_reach_and_new_garbage_is_still_c
         from gaitlab.realtime import freeze_heap
 
         kept = [[i] for i in range(50_000)]  # long-lived objects, built before the loop
-        freeze_heap()
+        frozen = freeze_heap()
         tracked = {id(o) for o in gc.get_objects()}
-        assert gc.get_freeze_count() >= 50_000, gc.get_freeze_count()
+        assert frozen == gc.get_freeze_count() >= 50_000, frozen
         assert not any(id(o) in tracked for o in kept[:100])  # not walked by a collection
 
         class Node:

@@ -56,6 +56,8 @@ class _Control:
         self.ui_lost = ""
         self.trips = 0
         self.gc = GcPauses()
+        self.frozen = 0
+        """Objects frozen out of the collector's reach once built (:func:`freeze_heap`)."""
 
     def dispatch(self, op: Op, arg: object) -> object:
         """One request -> its reply value (exhaustive over :class:`Op`)."""
@@ -71,7 +73,7 @@ class _Control:
                 ui_watchdog_trips=self.trips,
                 ui_lost=self.ui_lost,
                 gc_pause_max=self.gc.longest,
-                gc_frozen=self.gc.frozen(),
+                gc_frozen=self.frozen,
             )
         if op is Op.HISTORY:
             return runner.history()
@@ -142,7 +144,8 @@ def control_main(
         conn.send((Reply.ERROR, (type(exc).__name__, str(exc))))
         conn.close()
         return
-    freeze_heap()  # a full collection of this heap stalled every thread here for ~130 ms
+    control.frozen = freeze_heap()  # a full collection of this heap stalled every thread here
+    # for ~130 ms (a lost serial link)
     control.gc.install()
     control.runner.start()
     conn.send((Reply.OK, (control.info, os.getpid())))
