@@ -131,7 +131,7 @@ def test_page_loads_the_robot_is_drawn_and_the_status_line_is_in_view(app, page,
     # The status line and its one button sit above the tabs, whichever tab is open.
     open_tab(page, "Presets")
     page.get_by_text("walking").first.wait_for()
-    assert page.locator(f'button[id="{uid(app._action_btn)}"]').inner_text() == "Pause"
+    assert page.locator(f'button[id="{uid(app.action_button)}"]').inner_text() == "Pause"
     open_tab(page, "Gait")
     # viser's loose number box beside each slider is hidden; the strict box is shown.
     slider = uid(app.panel.handles["stride_length"])
@@ -228,7 +228,7 @@ def test_a_fall_shows_in_the_status_line_with_the_reset_button(app, page):
     # machine is not starved. Measured 2.3 s with the load average at 11 on 2 cores (other
     # software-rendered browsers running), hence the margin: a page that never updates fails.
     assert shown < 10.0
-    button = page.locator(f'button[id="{uid(app._action_btn)}"]')
+    button = page.locator(f'button[id="{uid(app.action_button)}"]')
     wait_for(lambda: button.inner_text() == "Reset", what="the Reset button")
     app.control.runner.backend.tipped = False
     button.click()

@@ -336,11 +336,11 @@ def test_status_line_button_follows_the_state_and_does_what_it_says(app):
     ws = _watch(app)
     try:
         assert wait_for(lambda: app._status_view and app._status_view.state == "walking")
-        assert app._action_btn.label == "Pause" and "walking" in app._state_md.content
+        assert app.action_button.label == "Pause" and "walking" in app._state_md.content
         click = SimpleNamespace(client=SimpleNamespace(client_id=1, add_notification=print))
         app._on_action(click)
         assert wait_for(lambda: app._status_view.state == "paused")
-        assert app._action_btn.label == "Run" and "paused" in app._state_md.content
+        assert app.action_button.label == "Run" and "paused" in app._state_md.content
         app._on_action(click)
         assert wait_for(lambda: app._status_view.state == "walking")
     finally:
@@ -465,6 +465,9 @@ def test_the_drive_tab_is_each_browsers_own_too(app):
         assert not (theirs.move.visible or theirs.turn.visible) and theirs.pad_note.visible
         assert mine.move.visible and mine.turn.visible and not mine.pad_note.visible
         assert not theirs.follow.disabled
+        # The status line's button (Pause, Run, ...) is each browser's own too.
+        assert app._browsers[watcher.client_id].action.disabled
+        assert not app._browsers[driver.client_id].action.disabled
         watcher.send_update(theirs.speed, 1.7)  # a forged edit of its disabled slider
         assert wait_for(lambda: "read-only" in app.last_error)
         assert wait_for(lambda: theirs.speed.value == 1.0)  # back to the value in force

@@ -77,10 +77,21 @@ CAMERA_REFRESH_FRAMES = 15
 """A following camera is sent again every this many frames, even if it seems in place."""
 
 
+ACTION_ORDER = 25.0
+"""Where each browser's status-line button sits among the top-level widgets (after the line)."""
+
+
+def _show_action(button: viser.GuiButtonHandle, action: Action) -> None:
+    button.label = action.value
+    button.color = ACTION_COLORS[action]
+
+
 @dataclass(frozen=True)
 class BrowserWidgets:
     """One browser's own widgets (viser's per-client GUI, inside the shared tabs)."""
 
+    action: viser.GuiButtonHandle
+    """The status line's button: the one action that helps now (Run, Pause, Arm, ...)."""
     params: ParamPanel
     drive: DrivePanel
     presets: PresetForm
@@ -92,6 +103,8 @@ class BrowserWidgets:
 
     def set_enabled(self, enabled: bool) -> None:
         """Enabled for the browser that may drive, disabled for one that watches."""
+        if self.action.disabled == enabled:
+            self.action.disabled = not enabled
         self.params.set_enabled(enabled)
         self.drive.set_enabled(enabled)
         self.presets.set_enabled(enabled)
@@ -154,6 +167,8 @@ class GaitlabApp(PresetTab):
         self._browsers: dict[int, BrowserWidgets] = {}
         """Each connected browser's own widgets, by client id."""
         self._panels_lock = threading.Lock()
+        self._action_lock = threading.Lock()
+        """Held while the status-line buttons change (taken before ``_panels_lock``)."""
         self._teleop_stride = self._params.stride_length
         """The teleop stride [m] the holder last set (every browser's slider shows it)."""
         self._build_lock = threading.Lock()
@@ -204,13 +219,14 @@ class GaitlabApp(PresetTab):
     def _build_gui(self, preset_name: str) -> None:
         gui = self.server.gui
         backend = self.control.info
-        gui.add_markdown(f"**gaitlab** · {self.model.name} · backend `{backend.name}`")
-        # The status line and its one button, above everything: always in view.
-        self._state_md = gui.add_markdown("● **starting**")
-        self._action_btn = gui.add_button(Action.PAUSE.value, color=ACTION_COLORS[Action.PAUSE])
-        self._action_btn.on_click(self._on_action)
+        # Explicit orders: each browser's own status-line button goes between the line and
+        # the control line (ACTION_ORDER), above everything: always in view.
+        gui.add_markdown(f"**gaitlab** · {self.model.name} · backend `{backend.name}`", order=10)
+        self._state_md = gui.add_markdown("● **starting**", order=20)
         self._status_view: StatusView | None = None
-        self._control_md = gui.add_markdown("Control: free — change any value to take it.")
+        self._control_md = gui.add_markdown(
+            "Control: free — change any value to take it.", order=30
+        )
         if backend.needs_arming:
             # Hardware: the e-stop sits above everything and works for every browser.
             self._estop_btn = gui.add_button(
@@ -218,10 +234,11 @@ class GaitlabApp(PresetTab):
                 color="red",
                 icon=viser.Icon.HAND_STOP,
                 hint="Latches the emergency stop on the robot; works for everyone",
+                order=40,
             )
             self._estop_btn.on_click(self._on_estop)
-            self._hw_md = gui.add_markdown("hardware: connecting…")
-        tabs = gui.add_tab_group()
+            self._hw_md = gui.add_markdown("hardware: connecting…", order=50)
+        tabs = gui.add_tab_group(order=60)
         self._gait_tab = tabs.add_tab("Gait")
         with self._gait_tab:
             self._cycle_md = gui.add_markdown("")
@@ -310,9 +327,11 @@ class GaitlabApp(PresetTab):
         try:
             widgets = self._build_browser_widgets(client)
             widgets.params.show(self._params)
-            with self._panels_lock:  # lock changes apply under it too: no stale enabled state
+            with self._action_lock, self._panels_lock:  # no stale enabled state or action
                 self._browsers[client.client_id] = widgets
                 widgets.set_enabled(self.lock.holder in (None, client.client_id))
+                if self._status_view is not None:
+                    _show_action(widgets.action, self._status_view.action)
         except (KeyError, RuntimeError):
             # viser removes a browser's widgets when it leaves, also halfway through building
             # them ("KeyError: <container uuid>", "Cannot assign to ... on a removed ...").
@@ -325,6 +344,12 @@ class GaitlabApp(PresetTab):
     def _build_browser_widgets(self, client: viser.ClientHandle) -> BrowserWidgets:
         """This browser's own widgets, inside the shared tabs: disabled while another browser
         holds control, and always showing the values in force."""
+        view = self._status_view
+        action = view.action if view is not None else Action.PAUSE
+        button = client.gui.add_button(
+            action.value, color=ACTION_COLORS[action], order=ACTION_ORDER
+        )
+        button.on_click(self._on_action)
         with self._build_lock:  # one `with tab` at a time (viser's rule)
             with self._gait_tab:
                 panel = ParamPanel(
@@ -357,7 +382,7 @@ class GaitlabApp(PresetTab):
                     )
                 with self._calibration_folder:
                     calibration = self.calibration.add_form(client.client_id, client.gui)
-        return BrowserWidgets(panel, drive, presets, tune, hardware, calibration)
+        return BrowserWidgets(button, panel, drive, presets, tune, hardware, calibration)
 
     def _forget_browser(self, client_id: int) -> None:
         with self._panels_lock:
@@ -466,6 +491,13 @@ class GaitlabApp(PresetTab):
         """The Presets tab form of the first browser still connected (None without one)."""
         forms = self.preset_forms
         return forms[min(forms)] if forms else None
+
+    @property
+    def action_button(self) -> viser.GuiButtonHandle | None:
+        """The status-line button of the first browser still connected (None without one)."""
+        with self._panels_lock:
+            first = min(self._browsers, default=None)
+            return self._browsers[first].action if first is not None else None
 
     @property
     def panel(self) -> ParamPanel | None:
@@ -782,10 +814,10 @@ class GaitlabApp(PresetTab):
         if previous is not None and previous.markdown == view.markdown:
             return
         self._state_md.content = view.markdown
-        if previous is None or previous.action != view.action:
-            self._action_btn.label = view.action.value
-            self._action_btn.color = ACTION_COLORS[view.action]
-        self._status_view = view  # published last: whoever reads it sees the widgets updated
+        with self._action_lock:  # a browser connecting meanwhile gets this view's action
+            if previous is None or previous.action != view.action:
+                self._for_each_browser(lambda _client_id, w: _show_action(w.action, view.action))
+            self._status_view = view  # published last: whoever reads it sees the widgets updated
 
     def _update_status(self, snap: RunnerSnapshot) -> None:
         lines = [
