@@ -137,31 +137,45 @@ def bench_startup(robot: str, *, timeout: float = 60.0) -> dict[str, float | str
     return {"startup_s": round(answered, 2)}
 
 
+SIM_BLOCK_TICKS = 150
+"""Ticks per timed block of :func:`bench_simulation` (0.5 s simulated)."""
+
+
 def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, float]:
-    """Simulated seconds per wall second: the full loop (runner + generator + PyBullet at
-    300 Hz) and bare ``stepSimulation`` on the same scene, measured in the same run."""
+    """The full loop (runner + generator + PyBullet at 300 Hz) against bare ``stepSimulation``
+    on the same scene, in alternating blocks of :data:`SIM_BLOCK_TICKS` ticks (the bare steps
+    are undone, so the robot walks on): ``sim_overhead_pct`` is the median over the blocks of
+    (full - bare) / bare. Alternating keeps a shared machine's drift out of the comparison
+    (one long run of each gave 24-120 % on the same code)."""
     from gaitlab.app.runner import Runner
     from gaitlab.backends.pybullet_backend import PyBulletBackend
 
     seconds = 2.0 if quick else 10.0
+    blocks = max(2, round(seconds / (SIM_BLOCK_TICKS / 300.0)))
     clock = time.perf_counter
+    full: list[float] = []
+    bare: list[float] = []
     with PyBulletBackend(model) as backend:
         runner = Runner(GaitGenerator(model, GaitParams()), backend)
         runner.run_for(1.5)  # stand up and start walking before timing
-        t0 = clock()
-        runner.run_for(seconds)
-        full = clock() - t0
-        steps = round(seconds / backend.dt)
-        t0 = clock()
-        backend.step_physics_only(steps)
-        bare = clock() - t0
+        for _ in range(blocks):
+            t0 = clock()
+            runner.run_for(SIM_BLOCK_TICKS * backend.dt)
+            full.append((clock() - t0) / SIM_BLOCK_TICKS)
+            t0 = clock()
+            backend.step_physics_only(SIM_BLOCK_TICKS, undo=True)
+            bare.append((clock() - t0) / SIM_BLOCK_TICKS)
+        walking = runner.latest is not None and runner.latest.fall is None
+    tick, step = statistics.median(full), statistics.median(bare)
+    overhead = statistics.median(100.0 * (f - b) / b for f, b in zip(full, bare, strict=True))
     return {
-        "sim_rtf": round(seconds / full, 2),
-        "physics_rtf": round(seconds / bare, 2),
-        "sim_overhead_pct": round(100.0 * (full - bare) / bare, 1),
-        "sim_tick_us": round(full / steps * 1e6, 1),
-        "physics_step_us": round(bare / steps * 1e6, 1),
-        "sim_seconds_timed": seconds,
+        "sim_rtf": round(backend.dt / tick, 2),
+        "physics_rtf": round(backend.dt / step, 2),
+        "sim_overhead_pct": round(overhead, 1),
+        "sim_tick_us": round(tick * 1e6, 1),
+        "physics_step_us": round(step * 1e6, 1),
+        "sim_blocks_timed": blocks,
+        "sim_walking_at_end": int(walking),
     }
 
 

@@ -427,17 +427,24 @@ class PyBulletBackend(Backend):
             raise BackendError(f"PyBullet lost the simulation: {exc}") from exc
         return self._state
 
-    def step_physics_only(self, n: int) -> None:
+    def step_physics_only(self, n: int, *, undo: bool = False) -> None:
         """Run ``n`` bare physics steps with the current motor targets, reading nothing back.
 
         For benchmarks that compare raw PyBullet speed with :meth:`step`. Simulated time
-        advances by ``n`` physics timesteps; :attr:`state` is not refreshed.
+        advances by ``n`` physics timesteps; :attr:`state` is not refreshed. ``undo``: put the
+        world (and the time) back as it was afterwards, so that a benchmark can interleave bare
+        and full steps on one scene without the bare ones moving the robot.
         """
-        self._live()
+        pb = self._live()
+        saved = pb.saveState(physicsClientId=self._cid) if undo else None
         step = self._step_simulation
         for _ in range(int(n)):
             step()
-        self._physics_steps += int(n)
+        if saved is None:
+            self._physics_steps += int(n)
+        else:
+            pb.restoreState(saved, physicsClientId=self._cid)
+            pb.removeState(saved, physicsClientId=self._cid)
 
     def set_ground_friction(self, mu: float) -> None:
         """Set the foot-ground Coulomb friction coefficient [-] (takes effect at the next step)."""
