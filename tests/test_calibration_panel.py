@@ -110,17 +110,23 @@ class Page:
         return self.panel.message_md.content
 
 
-@pytest.fixture
-def setup(tmp_path):
-    # The app's guarded server (once the guard is installed by any test, an unguarded viser
-    # server on another port is refused: 503).
-    server = viser_guard.start_server(
+def guarded_server():
+    """The app's guarded server (once the guard is installed by any test, an unguarded viser
+    server on another port is refused: 503)."""
+    return viser_guard.start_server(
         "127.0.0.1",
         0,
         make_policy=lambda bound: AccessPolicy.for_server("127.0.0.1", bound),
         max_upload_bytes=1024,
         notify=lambda *_: None,
     )
+
+
+@pytest.fixture
+def setup(tmp_path):
+    # The app's guarded server (once the guard is installed by any test, an unguarded viser
+    # server on another port is refused: 503).
+    server = guarded_server()
     control = FakeControl(tmp_path / "calibration" / "a1.json")
     folder = server.gui.add_folder("Calibration")
     with folder:
@@ -256,13 +262,7 @@ def test_a_failing_save_leaves_the_old_file_intact(setup, monkeypatch):
 
 
 def test_a_watchers_inputs_are_disabled_and_it_sees_the_holders_joint(tmp_path):
-    server = viser_guard.start_server(
-        "127.0.0.1",
-        0,
-        make_policy=lambda bound: AccessPolicy.for_server("127.0.0.1", bound),
-        max_upload_bytes=1024,
-        notify=lambda *_: None,
-    )
+    server = guarded_server()
     try:
         control = FakeControl(tmp_path / "a1.json")
         holder: list[int] = []
