@@ -55,8 +55,11 @@ def visit(app, frames: int = 2) -> None:
 
 def sizes(app) -> dict[str, int]:
     websock = app.server._websock_server
+    # viser runs callbacks on a thread pool that starts its workers lazily, one more whenever
+    # callbacks overlap (up to its max_workers): bounded, and counted apart below.
+    threads = [t.name for t in threading.enumerate()]
     return {
-        "threads": threading.active_count(),
+        "threads": sum(not name.startswith("ThreadPoolExecutor") for name in threads),
         "clients": len(websock._client_state_from_id),
         "broadcast_messages": len(websock._broadcast_buffer.message_from_id),
         "broadcast_cursors": len(websock._broadcast_buffer.generator_cursors),
@@ -82,6 +85,10 @@ def test_connection_churn_grows_nothing_and_logs_no_error(app, caplog):
     grown = after.pop("broadcast_messages") - first.pop("broadcast_messages")
     assert grown < visits, f"viser's broadcast buffer grew by {grown} in {visits} visits"
     assert after == first, f"{first} -> {after}"
+    pool = app.server._thread_executor
+    assert sum(t.name.startswith("ThreadPoolExecutor") for t in threading.enumerate()) <= (
+        pool._max_workers
+    )
     assert after["clients"] == after["broadcast_cursors"] == after["followed"] == 0
     assert after["panels"] == 0  # each browser's own widgets left with it
     assert app.lock.holder is None
