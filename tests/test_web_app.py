@@ -538,3 +538,14 @@ def test_a_browser_that_unticks_camera_follow_keeps_its_own_camera(app):
         app.drives[holder].follow.value = True
         app.resume_rendering()
         watcher.close()
+
+
+def test_the_status_line_shows_a_change_of_state_at_once_and_its_numbers_at_5_hz():
+    from gaitlab.app.web.render import ChangeOrRate
+
+    due = ChangeOrRate(5.0)
+    assert due.due(("walking",), 100.0)  # the first line
+    assert not due.due(("walking",), 100.05)  # a frame later, same state: numbers wait
+    assert due.due(("paused",), 100.06)  # a change of state: at once
+    assert not due.due(("paused",), 100.2)
+    assert due.due(("paused",), 100.27)  # 5 Hz: the numbers follow

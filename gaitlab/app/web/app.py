@@ -45,7 +45,14 @@ from gaitlab.app.web.plots import LegPlots
 from gaitlab.app.web.preset_tab import PresetTab
 from gaitlab.app.web.quality_panel import QualityPanel
 from gaitlab.app.web.ranges import robot_ranges
-from gaitlab.app.web.render import CAMERA_LOOK_AT, CAMERA_POSITION, RENDER_RATE, Rendering
+from gaitlab.app.web.render import (
+    CAMERA_LOOK_AT,
+    CAMERA_POSITION,
+    RENDER_RATE,
+    STATE_NUMBERS_RATE,
+    ChangeOrRate,
+    Rendering,
+)
 from gaitlab.app.web.scene import RobotScene
 from gaitlab.app.web.status import Action, StatusView
 from gaitlab.app.web.tune_panel import TunePanel
@@ -176,6 +183,7 @@ class GaitlabApp(PresetTab, Browsers, Rendering):
         gui.add_markdown(f"**gaitlab** · {self.model.name} · backend `{backend.name}`", order=10)
         self._state_md = gui.add_markdown("● **starting**", order=20)
         self._status_view: StatusView | None = None
+        self._state_line_due = ChangeOrRate(STATE_NUMBERS_RATE)
         self._control_md = gui.add_markdown(
             "Control: free — change any value to take it.", order=30
         )

@@ -24,7 +24,7 @@ from gaitlab.core.legs import LEG_NAMES
 if TYPE_CHECKING:
     from gaitlab.app.web.app import GaitlabApp
 
-__all__ = ["RENDER_RATE", "Rendering"]
+__all__ = ["RENDER_RATE", "ChangeOrRate", "Rendering"]
 
 log = logging.getLogger("gaitlab.app.web.app")
 
@@ -32,6 +32,8 @@ RENDER_RATE = 30.0
 """Scene updates per second."""
 STATUS_EVERY = 6
 """Status text and plots are refreshed every this many rendered frames (5 Hz)."""
+STATE_NUMBERS_RATE = 5.0
+"""How often [Hz] the status line's numbers are refreshed (a change of state shows at once)."""
 CAMERA_POSITION = (0.6, -0.8, 0.5)
 """Initial camera position [m], world frame: front-right of the robot, above."""
 CAMERA_LOOK_AT = (0.0, 0.0, 0.15)
@@ -39,6 +41,22 @@ NEW_CLIENT_VIEW_FRAMES = 20
 """Rendered frames during which a new browser's camera is put on the default view."""
 CAMERA_REFRESH_FRAMES = 15
 """A following camera is sent again every this many frames, even if it seems in place."""
+
+
+class ChangeOrRate:
+    """Whether to send a line now: at once when its ``key`` (the state it shows) changed, else
+    at most at ``rate`` [Hz] (pure: time is passed in)."""
+
+    def __init__(self, rate: float) -> None:
+        self.period = 1.0 / rate
+        self._key: object = object()  # equal to no key: the first call is due
+        self._sent = -math.inf
+
+    def due(self, key: object, now: float) -> bool:
+        if key == self._key and now - self._sent < self.period:
+            return False
+        self._key, self._sent = key, now
+        return True
 
 
 class Rendering:
@@ -151,11 +169,29 @@ class Rendering:
                 camera.look_at = target
 
     def _update_state_line(self: GaitlabApp, snap: RunnerSnapshot) -> None:
-        """The status line above the tabs and its button (sent only when they change)."""
+        """The status line above the tabs and its button (sent only when they change).
+
+        Called every frame, so that a change of state (a fall, a lost link) shows within one
+        frame; the line's numbers (time, path) are refreshed at :data:`STATE_NUMBERS_RATE`."""
         control = self.control
+        status = control.status
+        key = (
+            snap.mode,
+            snap.fall,
+            snap.error,
+            snap.amplitude < 1.0,
+            snap.ik_failures > 0,
+            status.armed,
+            status.estopped,
+            status.link_ok,
+            status.message,
+            control.lost_reason,
+        )
+        if not self._state_line_due.due(key, time.monotonic()):
+            return
         view = describe_status(
             snap,
-            control.status,
+            status,
             needs_arming=control.info.needs_arming,
             odometry=self._odometry_note,
             lost=control.lost_reason,
