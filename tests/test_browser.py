@@ -240,7 +240,7 @@ def test_a_tuning_run_shows_its_trials_and_the_best_is_applied(app, page):
     """The Tune tab: Start in the page, the trials and the best reach the page, "Try best"
     puts the best parameters in force."""
     tune = app.tune
-    form = tune.forms[min(tune.forms)]  # the page's own form
+    form = app.tune_forms[min(app.tune_forms)]  # the page's own form
     form.trials.value, form.seconds.value, form.seeds.value = "2", "1", "1"
     for name, box in form.tuned.items():
         box.value = name == "stride_length"

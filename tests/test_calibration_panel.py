@@ -84,11 +84,19 @@ def wait_for(condition, timeout=10.0):
     return False
 
 
+class Forms(list):
+    """The browsers' inputs, kept as the app keeps them (the panel's ``each_form``)."""
+
+    def each(self, action) -> None:
+        for form in self:
+            action(form)
+
+
 class Page:
     """One browser with its own inputs (built as the app does on connect): presses buttons by
     sending what the page sends."""
 
-    def __init__(self, server, panel, folder) -> None:
+    def __init__(self, server, panel, folder, forms) -> None:
         self.panel = panel
         before = set(server.get_clients())
         self.ws = viser_client.connect(server.get_port(), None)
@@ -96,7 +104,8 @@ class Page:
         assert wait_for(lambda: set(server.get_clients()) - before)
         self.client_id = max(set(server.get_clients()) - before)
         with folder:
-            self.form = panel.add_form(self.client_id, server.get_clients()[self.client_id].gui)
+            self.form = panel.add_form(server.get_clients()[self.client_id].gui)
+        forms.append(self.form)
         self.presses = 0
 
     def press(self, button) -> str:
@@ -128,10 +137,10 @@ def setup(tmp_path):
     # server on another port is refused: 503).
     server = guarded_server()
     control = FakeControl(tmp_path / "calibration" / "a1.json")
-    folder = server.gui.add_folder("Calibration")
+    folder, forms = server.gui.add_folder("Calibration"), Forms()
     with folder:
-        panel = CalibrationPanel(server.gui, control)
-    page = Page(server, panel, folder)
+        panel = CalibrationPanel(server.gui, control, each_form=forms.each)
+    page = Page(server, panel, folder, forms)
     yield control, panel, page
     page.ws.close()
     server.stop()
@@ -266,12 +275,15 @@ def test_a_watchers_inputs_are_disabled_and_it_sees_the_holders_joint(tmp_path):
     try:
         control = FakeControl(tmp_path / "a1.json")
         holder: list[int] = []
-        folder = server.gui.add_folder("Calibration")
+        folder, forms = server.gui.add_folder("Calibration"), Forms()
         with folder:
             panel = CalibrationPanel(
-                server.gui, control, may_control=lambda client: client.client_id in holder
+                server.gui,
+                control,
+                each_form=forms.each,
+                may_control=lambda client: client.client_id in holder,
             )
-        mine, theirs = Page(server, panel, folder), Page(server, panel, folder)
+        mine, theirs = Page(server, panel, folder, forms), Page(server, panel, folder, forms)
         holder.append(mine.client_id)
         theirs.form.set_enabled(False)  # what the app does for a browser without control
         assert all(b.disabled for b in theirs.form.buttons) and theirs.form.joint.disabled

@@ -108,7 +108,7 @@ def app(a1, tmp_path_factory):
     library = PresetLibrary(user_dir=tmp_path_factory.mktemp("presets"))
     app = GaitlabApp(runner, port=0, presets=library, tune_executor=lambda _n: InlineExecutor())
     browser = viser_client.Browser(app)  # the form is each browser's own
-    app.form = app.tune.forms[browser.client_id]
+    app.form = app.tune_forms[browser.client_id]
     app.browser_id = browser.client_id
     yield app
     browser.close()

@@ -229,7 +229,11 @@ class GaitlabApp(PresetTab, Browsers, Rendering):
         self._tune_tab = tabs.add_tab("Tune")
         with self._tune_tab:
             self.tune = TunePanel(
-                gui, self, robot=str(self.model.urdf_path), make_executor=self._tune_executor
+                gui,
+                self,
+                robot=str(self.model.urdf_path),
+                each_form=lambda action: self._for_each_browser(lambda _c, w: action(w.tune)),
+                make_executor=self._tune_executor,
             )
         with tabs.add_tab("Status"):
             self._status_md = gui.add_markdown("starting…")
@@ -252,7 +256,12 @@ class GaitlabApp(PresetTab, Browsers, Rendering):
         )
         with self._calibration_folder:
             self.calibration = CalibrationPanel(
-                gui, CalibrationAccess(self.control), may_control=self._may_control
+                gui,
+                CalibrationAccess(self.control),
+                each_form=lambda action: self._for_each_browser(
+                    lambda _c, w: action(w.calibration)
+                ),
+                may_control=self._may_control,
             )
 
     @guarded

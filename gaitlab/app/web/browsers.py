@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import viser
 
@@ -128,7 +128,7 @@ class Browsers:
             with self._presets_tab:
                 presets = self._build_preset_form(client.gui)
             with self._tune_tab:
-                tune = self.tune.add_form(client.client_id, client.gui)
+                tune = self.tune.add_form(client.gui)
             hardware = calibration = None
             if self.control.info.needs_arming:
                 with self._safety_folder:
@@ -140,15 +140,12 @@ class Browsers:
                         on_reconnect=self._on_reconnect,
                     )
                 with self._calibration_folder:
-                    calibration = self.calibration.add_form(client.client_id, client.gui)
+                    calibration = self.calibration.add_form(client.gui)
         return BrowserWidgets(button, panel, drive, presets, tune, hardware, calibration)
 
     def _forget_browser(self: GaitlabApp, client_id: int) -> None:
         with self._panels_lock:
             self._browsers.pop(client_id, None)
-        self.tune.remove_form(client_id)
-        if self.control.info.needs_arming:
-            self.calibration.remove_form(client_id)
 
     def _control_label(self: GaitlabApp, client_id: int) -> str:
         holder = self.lock.holder
@@ -211,42 +208,50 @@ class Browsers:
         )
         return False
 
+    def _parts(self: GaitlabApp, part: str) -> dict[int, Any]:
+        """One field of :class:`BrowserWidgets` for each connected browser, by client id."""
+        with self._panels_lock:
+            return {client_id: getattr(w, part) for client_id, w in self._browsers.items()}
+
+    def _first(self: GaitlabApp, part: str) -> Any:
+        """That field of the first browser still connected (None without one)."""
+        parts = self._parts(part)
+        return parts[min(parts)] if parts else None
+
     @property
     def panels(self: GaitlabApp) -> dict[int, ParamPanel]:
         """Each connected browser's parameter widgets, by client id (a copy)."""
-        with self._panels_lock:
-            return {client_id: w.params for client_id, w in self._browsers.items()}
+        return self._parts("params")
 
     @property
     def drives(self: GaitlabApp) -> dict[int, DrivePanel]:
         """Each connected browser's Drive tab widgets, by client id (a copy)."""
-        with self._panels_lock:
-            return {client_id: w.drive for client_id, w in self._browsers.items()}
+        return self._parts("drive")
 
     @property
     def preset_forms(self: GaitlabApp) -> dict[int, PresetForm]:
         """Each connected browser's Presets tab form, by client id (a copy)."""
-        with self._panels_lock:
-            return {client_id: w.presets for client_id, w in self._browsers.items()}
+        return self._parts("presets")
 
     @property
-    def preset_form(self: GaitlabApp) -> PresetForm | None:
-        """The Presets tab form of the first browser still connected (None without one)."""
-        forms = self.preset_forms
-        return forms[min(forms)] if forms else None
-
-    @property
-    def action_button(self: GaitlabApp) -> viser.GuiButtonHandle | None:
-        """The status-line button of the first browser still connected (None without one)."""
-        with self._panels_lock:
-            first = min(self._browsers, default=None)
-            return self._browsers[first].action if first is not None else None
+    def tune_forms(self: GaitlabApp) -> dict[int, TuneForm]:
+        """Each connected browser's Tune tab form, by client id (a copy)."""
+        return self._parts("tune")
 
     @property
     def panel(self: GaitlabApp) -> ParamPanel | None:
         """The parameter widgets of the first browser still connected (None without one)."""
-        panels = self.panels
-        return panels[min(panels)] if panels else None
+        return self._first("params")
+
+    @property
+    def preset_form(self: GaitlabApp) -> PresetForm | None:
+        """The Presets tab form of the first browser still connected (None without one)."""
+        return self._first("presets")
+
+    @property
+    def action_button(self: GaitlabApp) -> viser.GuiButtonHandle | None:
+        """The status-line button of the first browser still connected (None without one)."""
+        return self._first("action")
 
     def _for_each_browser(self: GaitlabApp, action: Callable[[int, BrowserWidgets], None]) -> None:
         """Apply ``action`` to every browser's widgets, under the lock that _on_connect takes

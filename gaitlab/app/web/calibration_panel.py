@@ -29,7 +29,6 @@ import numpy as np
 import viser
 
 from gaitlab.app.runner import MAX_JOG
-from gaitlab.app.web.per_browser import BrowserForms
 from gaitlab.backends.base import BackendStatus
 from gaitlab.core.legs import LEG_NAMES
 from gaitlab.core.params import parse_number
@@ -179,6 +178,7 @@ class CalibrationPanel:
     Args:
         gui: where to build (the app opens the Hardware tab's "Calibration" folder first).
         control: the only thing the panel talks to.
+        each_form: applies an action to every connected browser's inputs (the app keeps them).
         may_control: whether a browser may press buttons (the app's control lock); default:
             everyone.
         clock: monotonic time [s] (tests pass a fake one).
@@ -189,10 +189,12 @@ class CalibrationPanel:
         gui: viser.GuiApi,
         control: CalibrationControl,
         *,
+        each_form: Callable[[Callable[[CalibrationForm], None]], None],
         may_control: Callable[[viser.ClientHandle | None], bool] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._control = control
+        self._each_form = each_form
         self._may_control = may_control or (lambda client: True)
         self._clock = clock
         self._lock = threading.Lock()
@@ -210,7 +212,6 @@ class CalibrationPanel:
         self._checked: tuple[Joint, float] | None = None
         self._pending: tuple[Calibration, float] | None = None
         self._shown: dict[int, str] = {}
-        self._forms: BrowserForms[CalibrationForm] = BrowserForms()
 
         self.progress_md = gui.add_markdown("")
         self.instructions_md = gui.add_markdown("")
@@ -223,8 +224,8 @@ class CalibrationPanel:
 
     # -- forms ---------------------------------------------------------------------------------
 
-    def add_form(self, client_id: int, gui: viser.GuiApi) -> CalibrationForm:
-        """Build ``client_id``'s inputs (inside the panel's container)."""
+    def add_form(self, gui: viser.GuiApi) -> CalibrationForm:
+        """Build a browser's inputs (with its own GUI, inside the panel's container)."""
         form = CalibrationForm(gui, self._labels, self._joint_label)
         actions: list[tuple[viser.GuiButtonHandle, Callable[[], str]]] = [
             (form.minus_btn, lambda: self._jog_by(form, -1.0)),
@@ -243,15 +244,7 @@ class CalibrationPanel:
         form.joint.on_update(lambda event: self._on_joint(event, form))
         with self._lock:
             form.show_ready(self._not_ready_reason() is None)
-        return self._forms.add(client_id, form)
-
-    def remove_form(self, client_id: int) -> None:
-        self._forms.remove(client_id)
-
-    @property
-    def forms(self) -> dict[int, CalibrationForm]:
-        """Each connected browser's inputs, by client id (a copy)."""
-        return self._forms.copy()
+        return form
 
     # -- the app's side ------------------------------------------------------------------------
 
@@ -272,7 +265,7 @@ class CalibrationPanel:
                     self._say("⚠ The last change was not applied (the status line says why).")
             self._show_texts()
             ready = self._not_ready_reason() is None
-        self._forms.each(lambda form: form.show_ready(ready))
+        self._each_form(lambda form: form.show_ready(ready))
 
     # -- callbacks -----------------------------------------------------------------------------
 
@@ -310,7 +303,7 @@ class CalibrationPanel:
                 self._checked = None
             self._show_texts()
         chosen = self._joint_label
-        self._forms.each(lambda f: f.show_joint(chosen))
+        self._each_form(lambda f: f.show_joint(chosen))
 
     def _jog_by(self, form: CalibrationForm, sign: float) -> str:
         step = parse_number(str(form.step_txt.value), "jog step")

@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 import viser
 
-from gaitlab.app.web.per_browser import BrowserForms
 from gaitlab.core.params import SPEC_BY_NAME, GaitParams, parse_number
 from gaitlab.errors import GaitlabError, ParameterError
 from gaitlab.robot.presets import Preset, PresetExistsError, PresetLibrary, check_preset_name
@@ -190,6 +189,7 @@ class TunePanel:
     Args:
         gui: where the shared widgets go (they follow every browser's form).
         host: the app (current parameters, presets, control).
+        each_form: applies an action to every connected browser's form (the app keeps them).
         robot: the robot as the workers load it (built-in name or URDF path).
         make_executor: builds a run's executor from a worker count (tests pass an in-process
             one); by default local worker processes.
@@ -201,11 +201,12 @@ class TunePanel:
         host: TuneHost,
         *,
         robot: str,
+        each_form: Callable[[Callable[[TuneForm], None]], None],
         make_executor: Callable[[int], EpisodeExecutor] | None = None,
     ) -> None:
         self._host = host
         self._robot = robot
-        self._forms: BrowserForms[TuneForm] = BrowserForms()
+        self._each_form = each_form
         self.tuning = LiveTuning(make_executor=make_executor, on_change=self.refresh)
         self._config: Any = None
         workers = page_workers()
@@ -234,20 +235,12 @@ class TunePanel:
 
     # ------------------------------------------------------------------ forms
 
-    def add_form(self, client_id: int, gui: viser.GuiApi) -> TuneForm:
-        """Build ``client_id``'s form (inside the tab) showing the run's state."""
+    def add_form(self, gui: viser.GuiApi) -> TuneForm:
+        """Build a browser's form (with its own GUI, inside the tab) showing the run's state."""
         form = TuneForm(gui, self, self._host.model)
         state = self.tuning.snapshot()
         form.show_run(active=state.active, has_best=state.best_params is not None)
-        return self._forms.add(client_id, form)
-
-    def remove_form(self, client_id: int) -> None:
-        self._forms.remove(client_id)
-
-    @property
-    def forms(self) -> dict[int, TuneForm]:
-        """Each connected browser's form, by client id (a copy)."""
-        return self._forms.copy()
+        return form
 
     # ------------------------------------------------------------------ actions
 
@@ -313,7 +306,7 @@ class TunePanel:
         """Show the run's state (called by the run after each change, from its thread)."""
         state = self.tuning.snapshot()
         has_best = state.best_params is not None
-        self._forms.each(lambda form: form.show_run(active=state.active, has_best=has_best))
+        self._each_form(lambda form: form.show_run(active=state.active, has_best=has_best))
         self.status_md.content = self._status_line(state)
         objective = self._config.objectives[0] if self._config else None
         self.plot.data = _plot_data(state.rows, objective)
