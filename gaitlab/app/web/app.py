@@ -12,8 +12,9 @@ Several browsers may be open: all see the robot; one at a time holds control
 to a stop in place. Stop works for everyone, always.
 
 Parts kept in their own modules and mixed in: each browser's widgets and the control lock
-(:mod:`~gaitlab.app.web.browsers`), the render loop (:mod:`~gaitlab.app.web.render`) and the
-Presets tab (:mod:`~gaitlab.app.web.preset_tab`).
+(:mod:`~gaitlab.app.web.browsers`), the render loop (:mod:`~gaitlab.app.web.render`), the
+Presets tab (:mod:`~gaitlab.app.web.preset_tab`) and the Hardware tab
+(:mod:`~gaitlab.app.web.hardware_form`).
 """
 
 from __future__ import annotations
@@ -30,16 +31,14 @@ from typing import TYPE_CHECKING, Any, assert_never
 import viser
 
 from gaitlab.app.control import ControlProcess, LocalControl
-from gaitlab.app.control.calibration import CalibrationAccess
 from gaitlab.app.runner import Runner
 from gaitlab.app.web import viser_guard
 from gaitlab.app.web.access import AccessPolicy
 from gaitlab.app.web.browsers import Browsers, BrowserWidgets
-from gaitlab.app.web.calibration_panel import CalibrationPanel
 from gaitlab.app.web.callbacks import guarded
 from gaitlab.app.web.controls import ParamPanel
 from gaitlab.app.web.drive_panel import TELEOP_MOVES, TELEOP_TURNS
-from gaitlab.app.web.hardware_form import HardwareForm
+from gaitlab.app.web.hardware_form import HardwareTab
 from gaitlab.app.web.lock import ControlLock
 from gaitlab.app.web.plots import LegPlots
 from gaitlab.app.web.preset_tab import PresetTab
@@ -74,7 +73,7 @@ __all__ = ["GaitlabApp", "TELEOP_MOVES"]
 log = logging.getLogger(__name__)
 
 
-class GaitlabApp(PresetTab, Browsers, Rendering):
+class GaitlabApp(PresetTab, HardwareTab, Browsers, Rendering):
     """The web UI around a control loop (which the app starts in real time and stops on close).
 
     Args:
@@ -239,46 +238,6 @@ class GaitlabApp(PresetTab, Browsers, Rendering):
             self._status_md = gui.add_markdown("starting…")
             self.plots = LegPlots(gui)
         self._update_cycle_text()
-
-    def _build_hardware_tab(self, gui: viser.GuiApi) -> None:
-        """The shared part: Disarm (everyone, like the E-STOP), the link statistics, the
-        ghost and the calibration session; each browser's controls go into the folders."""
-        self.scene.enable_ghost()
-        self._safety_folder = gui.add_folder("Safety and connection")
-        with self._safety_folder:
-            disarm = gui.add_button("Disarm", hint="Stops the robot; works for everyone")
-            disarm.on_click(self._on_disarm)
-            self._link_md = gui.add_markdown("", order=1e9)  # below each browser's controls
-        ghost = gui.add_checkbox("Show commanded pose (ghost)", initial_value=True)
-        ghost.on_update(lambda e: self.scene.show_ghost(bool(e.target.value)))
-        self._calibration_folder = gui.add_folder(
-            "Calibration (paused, armed)", expand_by_default=False
-        )
-        with self._calibration_folder:
-            self.calibration = CalibrationPanel(
-                gui,
-                CalibrationAccess(self.control),
-                each_form=lambda action: self._for_each_browser(
-                    lambda _c, w: action(w.calibration)
-                ),
-                may_control=self._may_control,
-            )
-
-    @guarded
-    def _on_disarm(self, _event: viser.GuiEvent) -> None:
-        self.control.disarm()  # anyone, always: stopping is never refused
-
-    @guarded
-    def _on_arm(self, event: viser.GuiEvent, _form: HardwareForm) -> None:
-        self._command(event, self.control.arm)
-
-    @guarded
-    def _on_clear_estop(self, event: viser.GuiEvent, _form: HardwareForm) -> None:
-        self._command(event, self.control.clear_estop)
-
-    @guarded
-    def _on_reconnect(self, event: viser.GuiEvent, form: HardwareForm) -> None:
-        self._command(event, lambda: self.control.reconnect(str(form.port.value) or None))
 
     @guarded
     def _on_estop(self, event: viser.GuiEvent) -> None:
