@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError, ParameterError
 from gaitlab.robot.catalog import load_robot
-from gaitlab.robot.generator import GaitGenerator
+from gaitlab.robot.generator import GaitGenerator, GaitSample
 from gaitlab.robot.presets import PresetLibrary
 
 
@@ -123,3 +124,21 @@ def test_any_parameter_sequence_in_range_gives_finite_targets(a1):
                 assert np.abs(gen.network.state).max() < 10
 
     check()
+
+
+def test_a_tick_sample_is_a_complete_gait_sample_and_counts_its_substeps(a1):
+    """The sample is built without the dataclass __init__ (one per control tick): it still
+    has every field, compares equal to one built normally, and step() records the substeps the
+    fused tick chose while sample() (no step) leaves them."""
+    gen = GaitGenerator(a1, GaitParams(omega_sw=7.0 * np.pi, a=30.0))
+    expected_substeps = gen.network.substeps_for(gen.dt, gen.prepared.cpg)
+    sample = gen.step()
+    assert set(vars(sample)) == {field.name for field in dataclasses.fields(GaitSample)}
+    rebuilt = GaitSample(**vars(sample))
+    assert rebuilt.t == sample.t and np.array_equal(rebuilt.ok, sample.ok)
+    assert gen.network.last_substeps == expected_substeps >= 1
+    gen.network.last_substeps = -5
+    gen.sample()
+    assert gen.network.last_substeps == -5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sample.t = 0.0  # type: ignore[misc]

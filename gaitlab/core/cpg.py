@@ -51,13 +51,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaitlab.core import kernels
-from gaitlab.core.jit import ensure_compiled
-from gaitlab.core.kernels import (
+from gaitlab.core import cpg_kernels
+from gaitlab.core.cpg_kernels import (
     MAX_RADIAL_RATE_PER_SUBSTEP,
     MAX_SWITCH_JUMP_PER_SUBSTEP,
     MAX_TURN_PER_SUBSTEP,
 )
+from gaitlab.core.jit import ensure_compiled
 from gaitlab.core.legs import NUM_LEGS
 from gaitlab.errors import ParameterError
 
@@ -168,20 +168,20 @@ class CPGCoefficients:
         if not np.all(np.isfinite(phi)):
             raise ParameterError("phase_offsets: values must be finite")
         u = np.exp(1j * phi)
-        table = np.empty((n, kernels.CPG_COLUMNS))
-        table[:, kernels.CPG_LIN_RE] = (al * m)[:, 0]
-        table[:, kernels.CPG_LIN_IM] = (w * (1.0 + b) / 2.0)[:, 0]
-        table[:, kernels.CPG_ALPHA] = al[:, 0]
-        table[:, kernels.CPG_HALF_SPAN] = (w * (b - 1.0) / 2.0)[:, 0]
-        table[:, kernels.CPG_HALF_A] = sharp[:, 0] / 2.0
-        table[:, kernels.CPG_TURN_RATE] = (w * np.maximum(b, 1.0))[:, 0]
-        table[:, kernels.CPG_SWITCH_JUMP] = (w * np.abs(b - 1.0))[:, 0]
-        table[:, kernels.CPG_ALPHA_MU] = (al * np.maximum(m, 1.0))[:, 0]
+        table = np.empty((n, cpg_kernels.CPG_COLUMNS))
+        table[:, cpg_kernels.CPG_LIN_RE] = (al * m)[:, 0]
+        table[:, cpg_kernels.CPG_LIN_IM] = (w * (1.0 + b) / 2.0)[:, 0]
+        table[:, cpg_kernels.CPG_ALPHA] = al[:, 0]
+        table[:, cpg_kernels.CPG_HALF_SPAN] = (w * (b - 1.0) / 2.0)[:, 0]
+        table[:, cpg_kernels.CPG_HALF_A] = sharp[:, 0] / 2.0
+        table[:, cpg_kernels.CPG_TURN_RATE] = (w * np.maximum(b, 1.0))[:, 0]
+        table[:, cpg_kernels.CPG_SWITCH_JUMP] = (w * np.abs(b - 1.0))[:, 0]
+        table[:, cpg_kernels.CPG_ALPHA_MU] = (al * np.maximum(m, 1.0))[:, 0]
         eta_u = e * u
-        table[:, kernels.CPG_ETA_U_RE : kernels.CPG_ETA_U_RE + NUM_LEGS] = eta_u.real
-        table[:, kernels.CPG_ETA_U_IM : kernels.CPG_ETA_U_IM + NUM_LEGS] = eta_u.imag
-        table[:, kernels.CPG_U_CONJ_RE : kernels.CPG_U_CONJ_RE + NUM_LEGS] = u.real
-        table[:, kernels.CPG_U_CONJ_IM : kernels.CPG_U_CONJ_IM + NUM_LEGS] = -u.imag
+        table[:, cpg_kernels.CPG_ETA_U_RE : cpg_kernels.CPG_ETA_U_RE + NUM_LEGS] = eta_u.real
+        table[:, cpg_kernels.CPG_ETA_U_IM : cpg_kernels.CPG_ETA_U_IM + NUM_LEGS] = eta_u.imag
+        table[:, cpg_kernels.CPG_U_CONJ_RE : cpg_kernels.CPG_U_CONJ_RE + NUM_LEGS] = u.real
+        table[:, cpg_kernels.CPG_U_CONJ_IM : cpg_kernels.CPG_U_CONJ_IM + NUM_LEGS] = -u.imag
         table.setflags(write=False)
         coeffs = cls(
             num_robots=n,
@@ -266,7 +266,7 @@ class HopfNetwork:
 
     def substeps_for(self, dt: float, coeffs: CPGCoefficients) -> int:
         """Number of RK4 substeps :meth:`step` uses for a step of ``dt`` seconds."""
-        return int(kernels.cpg_substeps(self._z, coeffs.table, float(dt)))
+        return int(cpg_kernels.cpg_substeps(self._z, coeffs.table, float(dt)))
 
     def step(self, dt: float, coeffs: CPGCoefficients) -> np.ndarray:
         """Advance by ``dt`` seconds with the given coefficients; return the new phases (N, 4)."""
@@ -278,9 +278,9 @@ class HopfNetwork:
                 f"the network has {self.num_robots}"
             )
         dt = float(dt)
-        n = int(kernels.cpg_substeps(self._z, coeffs.table, dt))
+        n = int(cpg_kernels.cpg_substeps(self._z, coeffs.table, dt))
         phase = np.empty(self._z.shape)
-        kernels.cpg_step(self._z, coeffs.table, dt, n, phase)
+        cpg_kernels.cpg_step(self._z, coeffs.table, dt, n, phase)
         self.last_substeps = n
         return phase
 

@@ -34,6 +34,7 @@ from gaitlab.core.legs import NUM_LEGS
 from gaitlab.core.params import GaitParams
 from gaitlab.core.trajectory import FootTrajectory
 from gaitlab.errors import ParameterError
+from gaitlab.frozen import frozen_instance
 from gaitlab.robot.model import RobotModel
 
 __all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams", "preview_cycle"]
@@ -63,6 +64,29 @@ class GaitSample:
     def ok(self) -> np.ndarray:
         """(N,): every leg reachable and within limits."""
         return np.all(self.reachable & self.within_limits, axis=-1)
+
+
+def _sample(
+    t: float,
+    phase: np.ndarray,
+    feet: np.ndarray,
+    q: np.ndarray,
+    reachable: np.ndarray,
+    within_limits: np.ndarray,
+) -> GaitSample:
+    """A :class:`GaitSample` built without the dataclass ``__init__`` (one per control tick:
+    see :mod:`gaitlab.frozen`)."""
+    return frozen_instance(
+        GaitSample,
+        {
+            "t": t,
+            "phase": phase,
+            "feet": feet,
+            "q": q,
+            "reachable": reachable,
+            "within_limits": within_limits,
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -291,25 +315,22 @@ class GaitGenerator:
     def step(self, dt: float | None = None) -> GaitSample:
         """Advance by ``dt`` (default :attr:`dt`) and return the new targets."""
         dt = self.dt if dt is None else float(dt)
-        network = self._network
-        substeps = int(kernels.cpg_substeps(network.advance_state(), self._coeffs.cpg.table, dt))
-        network.last_substeps = substeps
         self._t += dt
-        return self._tick(dt, substeps)
+        return self._tick(dt, -1)
 
     def sample(self) -> GaitSample:
         """The targets at the current state, without advancing time."""
         return self._tick(self.dt, 0)
 
     def _tick(self, dt: float, substeps: int) -> GaitSample:
-        """The fused kernel: ``substeps`` RK4 substeps of the CPG over ``dt`` (0: none), then
-        mapping, feedback correction and IK."""
+        """The fused kernel: ``substeps`` RK4 substeps of the CPG over ``dt`` (-1: as many as
+        the step needs, 0: none), then mapping, feedback correction and IK."""
         coeffs = self._coeffs
         correction = self._correction
         n = self.num_robots
         out = np.empty((n, NUM_LEGS, kernels.OUT_COLUMNS))
         flags = np.empty((n, NUM_LEGS, 2), dtype=bool)
-        kernels.tick(
+        used = kernels.tick(
             self._network.advance_state(),
             coeffs.cpg.table,
             coeffs.trajectory.table,
@@ -325,6 +346,8 @@ class GaitGenerator:
             out,
             flags,
         )
+        if used:
+            self._network.last_substeps = used
         phase = out[..., kernels.OUT_PHASE]
         feet = out[..., kernels.OUT_FEET : kernels.OUT_FEET + 3]
         if self._fused_ik:
@@ -334,9 +357,7 @@ class GaitGenerator:
             ik = self.model.ik.solve(feet, q_seed=self._q)
             q, within, reachable = ik.q, ik.within_limits, ik.reachable
         self._q = q
-        return GaitSample(
-            t=self._t, phase=phase, feet=feet, q=q, reachable=reachable, within_limits=within
-        )
+        return _sample(self._t, phase, feet, q, reachable, within)
 
     def preview_cycle(self, robot: int = 0, samples: int = 96) -> CyclePreview:
         """One full cycle of every foot of robot ``robot`` under the current parameters."""
