@@ -328,3 +328,30 @@ def test_foot_point_velocities_is_the_motion_of_the_foot_point(a1):
         expected = (position(eps) - position(-eps)) / (2 * eps)
         np.testing.assert_allclose(got, expected, atol=1e-6)
         assert np.abs(expected).max() > 1.0  # the points move: not a trivial zero
+
+
+def test_the_cache_directory_follows_every_kernel_source(tmp_path: Path):
+    """numba checks a cached function against its own file only: the cache directory is named
+    after all the kernel sources, so editing an inlined helper's module starts afresh."""
+    source = tmp_path / "core"
+    source.mkdir()
+    (source / "kernels.py").write_text("def tick(): return helper()\n")
+    (source / "fastmath.py").write_text("def helper(): return 1\n")
+    before = jit.kernel_sources_digest(source)
+    assert jit.kernel_sources_digest(source) == before
+    (source / "fastmath.py").write_text("def helper(): return 2\n")
+    assert jit.kernel_sources_digest(source) != before
+
+
+def test_cache_directories_of_old_sources_are_pruned_when_stale(tmp_path: Path):
+    (tmp_path / "numba-notes.txt").write_text("a file is never removed")
+    day = 86400.0
+    now = 1_000_000_000.0
+    old = jit.versioned_cache_dir(tmp_path, "old", now=now)
+    recent = jit.versioned_cache_dir(tmp_path, "recent", now=now + 6 * day)
+    assert old is not None and recent is not None
+    current = jit.versioned_cache_dir(tmp_path, "new", now=now + 7.5 * day)
+    assert current == tmp_path / "numba-new" and current.is_dir()
+    assert not old.exists()  # unused for 7.5 days
+    assert recent.exists()  # used 1.5 days ago
+    assert (tmp_path / "numba-notes.txt").exists()

@@ -19,13 +19,17 @@ that is not writable either. :func:`choose_cache_dir` picks the directory explic
 ``NUMBA_CACHE_DIR`` if set, else the in-tree ``__pycache__`` if writable, else
 ``$XDG_CACHE_HOME/gaitlab/numba`` (``~/.cache``), else a per-user directory in the temporary
 directory; with none writable, caching is turned off with a warning (start-up then compiles,
-it never fails).
+it never fails). Inside it, the cache lives in ``numba-<digest of the kernel sources>``
+(:func:`kernel_sources_digest`): numba checks a cached function against its own file only, and
+would otherwise run stale code inlined from an edited module.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -43,8 +47,10 @@ __all__ = [
     "ensure_entry",
     "jit_status",
     "kernel",
+    "kernel_sources_digest",
     "prange",
     "register_entry",
+    "versioned_cache_dir",
 ]
 
 log = logging.getLogger(__name__)
@@ -101,19 +107,59 @@ def choose_cache_dir(
     return None, "no writable cache directory"
 
 
+SOURCES_STALE_AFTER_DAYS = 7.0
+"""A cache directory of other kernel sources unused this long is removed at start-up."""
+
+
+def kernel_sources_digest(source_dir: Path) -> str:
+    """A digest of every module in ``source_dir`` (the kernels' package).
+
+    numba validates a cached function against its own source file only, not against the
+    functions it inlined from other modules: after an edit of ``fastmath.py`` the fused tick in
+    ``kernels.py`` would load stale machine code. The cache therefore lives in a directory named
+    after this digest, so that a change of any kernel source compiles everything afresh.
+    """
+    digest = hashlib.sha256()
+    for path in sorted(source_dir.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def versioned_cache_dir(base: Path, digest: str, *, now: float | None = None) -> Path | None:
+    """``base/numba-<digest>`` created (or None if it cannot be), marked as used now; sibling
+    directories of other sources unused for :data:`SOURCES_STALE_AFTER_DAYS` are removed."""
+    current = base / f"numba-{digest}"
+    if not _writable_dir(current):
+        return None
+    now = time.time() if now is None else now
+    os.utime(current, (now, now))
+    for sibling in base.glob("numba-*"):
+        try:
+            stale = now - sibling.stat().st_mtime > SOURCES_STALE_AFTER_DAYS * 86400.0
+        except OSError:
+            continue
+        if sibling != current and sibling.is_dir() and stale:
+            shutil.rmtree(sibling, ignore_errors=True)
+    return current
+
+
 _numba, _fallback_reason = _load_numba()
 _cache_enabled = True
 _cache_note = ""
 if _numba is not None:
-    _dir, _cache_note = choose_cache_dir(Path(__file__).resolve().parent)
-    if _dir is not None and _cache_note != "beside the source":
+    _source_dir = Path(__file__).resolve().parent
+    _base, _cache_note = choose_cache_dir(_source_dir)
+    if _base is None and os.environ.get("NUMBA_CACHE_DIR"):
+        _base = Path(os.environ["NUMBA_CACHE_DIR"])
+    _dir = None if _base is None else versioned_cache_dir(_base, kernel_sources_digest(_source_dir))
+    if _dir is not None:
         # numba reads config.CACHE_DIR when a function is decorated: this runs before any is.
         _numba.config.CACHE_DIR = str(_dir)
-    elif _dir is None and not os.environ.get("NUMBA_CACHE_DIR"):
+        _cache_note = f"{_dir} ({_cache_note})"
+    else:
         _cache_enabled = False
         log.warning("numba cache disabled (%s): the kernels compile at every start", _cache_note)
-    if _dir is not None:
-        _cache_note = f"{_dir} ({_cache_note})"
 else:
     log.warning(
         "gaitlab kernels run as plain Python, much slower: %s; install numba>=0.59 for speed",
