@@ -178,7 +178,7 @@ def test_yourdfpy_records_of_other_threads_are_not_swallowed(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     """The capture during a load is per thread: another thread's yourdfpy log still shows."""
-    from gaitlab.robot.model import _yourdfpy_log_captured
+    from gaitlab.robot.urdf_file import _yourdfpy_log_captured
 
     logger = logging.getLogger("yourdfpy.urdf")
     with caplog.at_level(logging.WARNING, logger="yourdfpy"), _yourdfpy_log_captured() as mine:
