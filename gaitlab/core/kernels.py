@@ -23,11 +23,16 @@ takes a few microseconds. numba compiles plain Python over arrays (no second imp
 to keep in step), caches the machine code on disk, and runs the same functions uncompiled when
 it is not available (:mod:`gaitlab.core.jit`).
 
-Accuracy: the formulas follow the numpy derivations (tanh written with expm1, and two angle
-differences of the IK taken as one atan2 each: changes that alter results by rounding only).
-Each robot is computed independently of the others, so a batch gives exactly the results of its
-robots run one by one, given the same RK4 substep count (chosen for the whole batch, as
-:meth:`HopfNetwork.step` always did).
+Layout: the CPG runs a block of :data:`~gaitlab.core.cpg_kernels.BLOCK_ROBOTS` robots a stage
+at a time (:mod:`gaitlab.core.cpg_kernels`); then each robot's phases, feet and IK. The blocks
+are the unit of the parallel loop.
+
+Accuracy: the formulas follow the numpy derivations, with changes that alter results by
+rounding only: tanh and the phases' atan2 from :mod:`gaitlab.core.fastmath`, the swing's sines
+from the oscillator state (see :func:`_foot`), and two angle differences of the IK taken as one
+atan2 each. Each robot is computed independently of the others, so a batch gives exactly the
+results of its robots run one by one, given the same RK4 substep count (chosen for the whole
+batch, as :meth:`HopfNetwork.step` always did).
 """
 
 from __future__ import annotations
