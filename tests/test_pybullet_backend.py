@@ -297,6 +297,30 @@ def test_nan_target_raises_and_applies_nothing(a1: RobotModel):
         assert np.array_equal(x, y)
 
 
+def test_targets_as_a_view_of_a_wider_array_command_the_same_joints(a1: RobotModel):
+    """The generator hands (4, 3) views into its wider output array: the backend commands each
+    joint its own value, as from a contiguous copy (twin backends stay bit-identical), and a NaN
+    in such a view is refused all the same."""
+    q = stance(a1, STAND_HEIGHT)
+    generator = GaitGenerator(a1, GaitParams())
+    wide = np.zeros((ticks(0.5), 4, 5))
+    for k in range(len(wide)):
+        wide[k, :, 1:4] = generator.step().q[0]
+    views = [wide[k, :, 1:4] for k in range(len(wide))]
+    assert not views[0].flags.c_contiguous
+    with PyBulletBackend(a1) as from_views, PyBulletBackend(a1) as from_copies:
+        from_views.reset(q, base_height=STAND_HEIGHT)
+        from_copies.reset(q, base_height=STAND_HEIGHT)
+        for view in views:
+            a, b = from_views.step(view), from_copies.step(np.ascontiguousarray(view))
+        for x, y in zip(state_arrays(a), state_arrays(b), strict=True):
+            assert np.array_equal(x, y)
+        np.testing.assert_allclose(a.q, views[-1], atol=0.1)  # it does follow the targets
+        wide[-1, 3, 2] = np.inf
+        with pytest.raises(BackendError, match="NaN or infinite"):
+            from_views.step(views[-1])
+
+
 def test_physics_substeps_keep_control_time_and_stand(a1: RobotModel):
     q = stance(a1, STAND_HEIGHT)
     with PyBulletBackend(a1, physics_substeps=3) as backend:
@@ -504,6 +528,9 @@ def test_lazily_converted_fields_equal_values_read_in_their_tick(a1: RobotModel)
             got = from_thread.get(k) or _readings(state)
             for name, value in eager[k].items():
                 np.testing.assert_array_equal(got[name], value, err_msg=f"{name}, tick {k}")
+            # The pose the runner reads every tick, as floats: the same numbers.
+            pose = (*eager[k]["base_position"].tolist(), *eager[k]["base_orientation"].tolist())
+            assert state.base_pose_floats == pose, k
         # Converted once, then kept.
         assert lazy[-1].foot_velocity is lazy[-1].foot_velocity and lazy[-1].q is lazy[-1].q
         # A pickled state is a plain RobotState with every value (the UI process gets those).
@@ -515,6 +542,9 @@ def test_lazily_converted_fields_equal_values_read_in_their_tick(a1: RobotModel)
             np.testing.assert_array_equal(value, expected[name], err_msg=name)
         replaced = dataclasses.replace(lazy[3], body_contact=True)
         np.testing.assert_array_equal(replaced.foot_velocity, eager[3]["foot_velocity"])
+        assert replaced.base_pose_floats == lazy[3].base_pose_floats
+        moved = dataclasses.replace(lazy[3], base_position=np.array([1.0, 2.0, 3.0]))
+        assert moved.base_pose_floats[:3] == (1.0, 2.0, 3.0)  # from the new arrays
         np.testing.assert_array_equal(replaced.q, eager[3]["q"])
         assert replaced.body_contact
         assert np.abs(np.array([e["foot_velocity"] for e in eager])).max() > 0.1  # feet moved
@@ -525,17 +555,19 @@ def test_lazily_converted_fields_equal_values_read_in_their_tick(a1: RobotModel)
 
 def test_a_state_built_from_readings_has_every_field(sim: PyBulletBackend, a1: RobotModel):
     """The conversion bypasses the dataclass __init__: every field of RobotState is still
-    there, stored or converted on demand."""
+    there, stored, converted on demand or (the same for every simulated state) the class's."""
     from gaitlab.backends.pybullet_state import PyBulletState
 
     sim.reset(stance(a1, STAND_HEIGHT), base_height=STAND_HEIGHT)
     state = sim.step(stance(a1, STAND_HEIGHT))
     assert isinstance(state, PyBulletState)
     names = {f.name for f in dataclasses.fields(RobotState)}
-    assert PyBulletState.lazy_fields <= names
-    assert names <= set(vars(state)) | PyBulletState.lazy_fields
-    for name in names - PyBulletState.lazy_fields:
+    lazy, constant = PyBulletState.lazy_fields, PyBulletState.constant_fields
+    assert lazy <= names and constant <= names and not lazy & constant
+    for name in names - lazy - constant:
         assert name in vars(state), name
+    assert state.orientation_valid is True
+    assert state.battery_voltage is None and state.faults == ()
     with pytest.raises(dataclasses.FrozenInstanceError):
         state.q = np.zeros((4, 3))  # type: ignore[misc]
 

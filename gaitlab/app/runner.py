@@ -5,8 +5,10 @@
   result in a one-slot mailbox; the control loop swaps it in at the start of the next tick. A
   change is never half-applied and never queued behind older ones.
 * Commands (pause, resume, reset) go through a queue and are executed between ticks.
-* Every tick publishes a :class:`RunnerSnapshot` by replacing one reference: observers (the web
-  UI) read :attr:`Runner.latest` whenever they like and never block the loop.
+* Every tick publishes its values by replacing one reference (a tuple: building the
+  :class:`RunnerSnapshot` itself cost the loop 2-3 us a tick, at 300 Hz, for observers that look
+  at one tick in ten): observers (the web UI) read :attr:`Runner.latest` whenever they like, get
+  the snapshot of the newest tick (built on the first read) and never block the loop.
 * It runs as fast as possible (:meth:`run_for`, for experiments and tests) or locked to the wall
   clock in a thread (:meth:`start`), sleeping to monotonic deadlines. A tick that ends after its
   deadline is an overrun: counted and reported, never hidden.
@@ -38,7 +40,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import assert_never
+from typing import Any, assert_never
 
 import numpy as np
 
@@ -147,6 +149,11 @@ class RunnerSnapshot:
         return float(self.state.rpy[2])
 
 
+_FIELDS = tuple(field.name for field in dataclasses.fields(RunnerSnapshot))
+"""The order of a tick's record (:meth:`Runner._publish`): the snapshot's fields."""
+_STATE, _ERROR = _FIELDS.index("state"), _FIELDS.index("error")
+
+
 class Runner(CommandMethods):
     """Steps a :class:`GaitGenerator` (one robot) and a :class:`Backend` at the backend's rate.
 
@@ -183,7 +190,10 @@ class Runner(CommandMethods):
         self._held_mid_stride = False
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._latest: RunnerSnapshot | None = None
+        self._record: tuple[Any, ...] | None = None
+        """The newest tick's values, in the order of :data:`_FIELDS` (replaced every tick)."""
+        self._built: tuple[tuple[Any, ...], RunnerSnapshot] | None = None
+        """A record and the snapshot built from it (:attr:`latest`)."""
         self._speed = 1.0
         self._jitter_p99 = 0.0
         self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(
@@ -240,8 +250,24 @@ class Runner(CommandMethods):
 
     @property
     def latest(self) -> RunnerSnapshot | None:
-        """The newest snapshot (never blocks)."""
-        return self._latest
+        """The newest snapshot (never blocks): the values of one tick, the newest when read.
+
+        Built from that tick's record on the first read and kept while no newer tick is
+        published (two threads reading at once may each build one: equal snapshots)."""
+        record = self._record
+        if record is None:
+            return None
+        built = self._built
+        if built is not None and built[0] is record:
+            return built[1]
+        snap = frozen_instance(RunnerSnapshot, dict(zip(_FIELDS, record, strict=True)))
+        self._built = (record, snap)
+        return snap
+
+    def _last_state(self) -> RobotState | None:
+        """What the backend measured in the newest tick."""
+        record = self._record
+        return None if record is None else record[_STATE]
 
     @property
     def speed(self) -> float:
@@ -276,7 +302,7 @@ class Runner(CommandMethods):
         if not rows:
             return np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4), dtype=bool)
         t = np.array([r[0] for r in rows])
-        phase = np.array([r[1] for r in rows])
+        phase = np.array([r[1][0] for r in rows])
         return t, phase, phase < 0.0
 
     # -- the loop ---------------------------------------------------------------------------
@@ -324,7 +350,7 @@ class Runner(CommandMethods):
         self._fall: str | None = None
         self._ramp = 0.0  # progress of the stride ramp, 0..1
         self._ramp_target = 1.0
-        self.generator.set_amplitude(0.0)
+        self._set_amplitude(0.0)
         self._restart_feedback()
         self._rate = 1.0 / self.backend.dt
         self._publish(None, state, error=None)
@@ -450,29 +476,41 @@ class Runner(CommandMethods):
         self.backend.arm()
         if not self.backend.status.armed:
             return
-        latest = self._latest
-        measured = latest.state.q if latest is not None else self._q_sent
+        last = self._last_state()
+        measured = last.q if last is not None else self._q_sent
         self._stand_from = measured
         self._q_sent = measured
         self._stand_tick0 = self._tick
         self._ramp, self._ramp_target = 0.0, 1.0
-        self.generator.set_amplitude(0.0)
+        self._set_amplitude(0.0)
         self.generator.reset()
         self._restart_feedback()
         self._held_mid_stride = False
         self._set_mode(RunMode.STANDING_UP if self._stand_ticks else RunMode.RUNNING)
 
     def step(self) -> RunnerSnapshot:
-        """Run one control tick now (fast mode, or called by the real-time thread)."""
+        """Run one control tick now; its snapshot."""
+        self._tick_once()
+        snap = self.latest
+        assert snap is not None
+        return snap
+
+    def _tick_once(self) -> None:
+        """One control tick (fast mode, or called by the real-time thread), published."""
         needs_arm = self.backend.needs_arming and self._mode != RunMode.DISARMED
         if needs_arm and not self.backend.status.armed:  # e-stop, link loss, watchdog
             self._set_mode(RunMode.DISARMED)  # first: the commands below see the mode as it is
-        self._handle_commands()
-        self._apply_pending()
+        # The common tick: no command, no new parameters, a steady stride (tested here, not
+        # in three calls that return at once: calls cost more than tests after a physics step).
+        if not self._commands.empty():  # one consumer: this thread
+            self._handle_commands()
+        if self._pending is not None:  # a reference read is atomic; set_params locks
+            self._apply_pending()
         sample = None
         mode = self._mode
         if mode is RunMode.RUNNING or mode is RunMode.PAUSING:
-            self._advance_ramp()
+            if self._ramp != self._ramp_target:
+                self._advance_ramp()
             if self._feedback_on:
                 self._update_feedback()
             sample = self.generator.step()
@@ -481,8 +519,8 @@ class Runner(CommandMethods):
                 self._set_mode(RunMode.PAUSED)
                 self._held = q
         elif mode is RunMode.DISARMED:
-            latest = self._latest
-            q = latest.state.q if latest is not None else self._q_sent
+            last = self._last_state()
+            q = last.q if last is not None else self._q_sent
         elif mode is RunMode.STANDING_UP:
             q = self._stand_up_target()
         else:
@@ -491,10 +529,12 @@ class Runner(CommandMethods):
                 q = self._paused_target()
         state = self.backend.step(q)
         if sample is not None:
-            # Backend time, the status line's t: plots and the status agree.
-            self._history.append((state.t, sample.phase[0]))
+            # Backend time, the status line's t: plots and the status agree. The (1, 4) phases
+            # as they are: history() takes the row (an index per tick costs more).
+            self._history.append((state.t, sample.phase))
         # Python floats: numpy scalars cost more than the arithmetic here.
-        x, y, z = state.base_position.tolist()
+        pose = state.base_pose_floats
+        x, y = pose[0], pose[1]
         last_x, last_y = self._last_xy
         self._path_length += math.hypot(x - last_x, y - last_y)
         self._last_xy = (x, y)
@@ -506,12 +546,12 @@ class Runner(CommandMethods):
         ):
             # A pause during the stand-up takes effect now: the stride stays at zero.
             self._set_mode(RunMode.RUNNING if self._ramp_target > 0.0 else RunMode.PAUSING)
-        fall = self._detect_fall(state, z) if self.backend.has_physics else None
+        fall = self._detect_fall(state) if self.backend.has_physics else None
         if fall and self._fall is None and self._mode is not RunMode.DISARMED:
             self._fall = fall
             self._set_mode(RunMode.FALLEN)
             log.warning("robot fell: %s", fall)
-        return self._publish(sample, state, error=None)
+        self._publish(sample, state, error=None)
 
     # -- feedback (not in the paper) ------------------------------------------------------------
 
@@ -519,8 +559,8 @@ class Runner(CommandMethods):
         """Refuse feedback gains when the backend measures no body orientation."""
         if not (params.posture_feedback or params.heading_feedback):
             return
-        latest = self._latest
-        if latest is not None and not latest.state.orientation_valid:
+        last = self._last_state()
+        if last is not None and not last.orientation_valid:
             gains = [
                 name
                 for name in ("posture_gain", "posture_rate_gain", "heading_gain")
@@ -542,6 +582,7 @@ class Runner(CommandMethods):
     def _feedback_params_changed(self) -> None:
         prepared = self.generator.prepared
         params = prepared.params[0]
+        self._params = params  # for the snapshots: the generator's parameters change only here
         self._feedback_on = (
             params.posture_feedback or params.heading_feedback or self._balance.active
         )
@@ -553,10 +594,9 @@ class Runner(CommandMethods):
 
     def _update_feedback(self) -> None:
         """Feed the newest measurement to the feedback; hand its correction to the generator."""
-        latest = self._latest
-        if latest is None:
+        state = self._last_state()
+        if state is None:
             return
-        state = latest.state
         prepared = self.generator.prepared
         params = prepared.params[0]
         suspended = None
@@ -568,7 +608,7 @@ class Runner(CommandMethods):
             params,
             Attitude.from_measurement(state.rpy, state.base_angular_velocity),
             commanded_yaw_rate=self._commanded_yaw_rate,
-            amplitude=_mean_amplitude(self.generator.amplitude),
+            amplitude=self._amplitude,
             suspended=suspended,
         )
         if not self._balance.active:  # switched off (or suspended) and faded out
@@ -605,7 +645,12 @@ class Runner(CommandMethods):
         elif self._ramp > self._ramp_target:
             self._ramp = max(self._ramp_target, self._ramp - step)
         s = self._ramp
-        self.generator.set_amplitude(s * s * (3.0 - 2.0 * s))
+        self._set_amplitude(s * s * (3.0 - 2.0 * s))
+
+    def _set_amplitude(self, amplitude: float) -> None:
+        """Scale the generator's stride; the runner keeps the value for its snapshots."""
+        self.generator.set_amplitude(amplitude)
+        self._amplitude = amplitude
 
     def _stand_up_target(self) -> np.ndarray:
         s = min(1.0, (self._tick - self._stand_tick0 + 1) / self._stand_ticks)
@@ -618,17 +663,17 @@ class Runner(CommandMethods):
         return self._stance_pose(height)
 
     def _safe_target(self, sample: GaitSample) -> np.ndarray:
-        # One robot: (1, 4) flags. all() over lists: numpy's reductions cost several times
-        # more in a loop whose caches the physics step has just flushed.
-        if all(sample.reachable[0].tolist()) and all(sample.within_limits[0].tolist()):
+        # One robot: (1, 4) flags. all() over lists: numpy's reductions (and views) cost several
+        # times more in a loop whose caches the physics step has just flushed.
+        if all(sample.reachable.tolist()[0]) and all(sample.within_limits.tolist()[0]):
             return sample.q[0]
         ok = (sample.reachable & sample.within_limits)[0]
         self._ik_failures += 1
         return np.where(ok[:, None], sample.q[0], self._q_sent)
 
-    def _detect_fall(self, state: RobotState, height: float) -> str | None:
-        """Why the robot in ``state`` has fallen, or None (``height``: of its body origin [m])."""
-        _, x, y, _ = state.base_orientation.tolist()
+    def _detect_fall(self, state: RobotState) -> str | None:
+        """Why the robot in ``state`` has fallen, or None."""
+        _, _, height, _, x, y, _ = state.base_pose_floats
         # cos(angle between body z and world z) = 1 - 2 (x^2 + y^2). A roll or a pitch beyond
         # the limit tilts the body z axis at least that much, so this also catches both.
         if 1.0 - 2.0 * (x * x + y * y) < _COS_MAX_TILT:
@@ -640,46 +685,39 @@ class Runner(CommandMethods):
             return "body touching the ground"
         return None
 
-    def _feedback_error(self) -> str | None:
+    def _publish(self, sample: GaitSample | None, state: RobotState, *, error: str | None) -> None:
         feedback = self._feedback
-        return None if feedback is None else feedback.suspended
-
-    def _publish(
-        self, sample: GaitSample | None, state: RobotState, *, error: str | None
-    ) -> RunnerSnapshot:
-        # Every field, without the dataclass __init__ (a third of the runner's own work per tick
-        # went there; tests/test_runner_snapshots.py checks that no field is left out).
-        snap = frozen_instance(
-            RunnerSnapshot,
-            {
-                "tick": self._tick,
-                "t": state.t,
-                "mode": self._mode,
-                "params": self.generator.prepared.params[0],
-                "sample": sample,
-                "q_target": self._q_sent,
-                "state": state,
-                "overruns": self._overruns,
-                "tick_rate": self._rate,
-                "ik_failures": self._ik_failures,
-                "amplitude": _mean_amplitude(self.generator.amplitude),
-                "fall": self._fall,
-                "error": error or self._command_error or self._feedback_error(),
-                "feedback": self._feedback,
-                "path_length": self._path_length,
-                "jitter_p99": self._jitter_p99,
-            },
+        feedback_error = None if feedback is None else feedback.suspended
+        # Every field, in the order of _FIELDS (tests/test_runner_snapshots.py checks each
+        # value): a tuple here, the snapshot when read (latest).
+        self._record = (
+            self._tick,  # tick
+            state.t,  # t
+            self._mode,  # mode
+            self._params,  # params
+            sample,  # sample
+            self._q_sent,  # q_target
+            state,  # state
+            self._overruns,  # overruns
+            self._rate,  # tick_rate
+            self._ik_failures,  # ik_failures
+            self._amplitude,  # amplitude
+            self._fall,  # fall
+            error or self._command_error or feedback_error,  # error
+            feedback,  # feedback
+            self._path_length,  # path_length
+            self._jitter_p99,  # jitter_p99
         )
-        self._latest = snap
         if self.on_tick is not None:
+            snap = self.latest
+            assert snap is not None
             self.on_tick(snap)
-        return snap
 
     def run_for(self, seconds: float) -> RunnerSnapshot:
         """Run ``seconds`` of backend time as fast as possible; return the last snapshot."""
-        snap = self._latest
         for _ in range(max(0, round(seconds / self.backend.dt))):
-            snap = self.step()
+            self._tick_once()
+        snap = self.latest
         assert snap is not None
         return snap
 
@@ -727,12 +765,13 @@ class Runner(CommandMethods):
         while not self._stop.is_set():
             lateness.append(max(0.0, clock() - (next_deadline - self.backend.dt / self._speed)))
             try:
-                self.step()
+                self._tick_once()
             except Exception as exc:  # the loop must survive anything a tick throws
                 log.exception("control tick failed")
-                latest = self._latest
-                if latest is not None:
-                    self._latest = _with_error(latest, f"{type(exc).__name__}: {exc}")
+                record = self._record
+                if record is not None:
+                    error = f"{type(exc).__name__}: {exc}"
+                    self._record = (*record[:_ERROR], error, *record[_ERROR + 1 :])
             dt = self.backend.dt / self._speed
             now = clock()
             if now > next_deadline:
@@ -758,11 +797,3 @@ def _checked_jog(offsets: object) -> np.ndarray:
     if np.abs(jog).max() > MAX_JOG:
         raise GaitlabError(f"jog: offsets are limited to {MAX_JOG} rad")
     return jog.copy()
-
-
-def _mean_amplitude(amplitude: float | np.ndarray) -> float:
-    return amplitude if isinstance(amplitude, float) else float(np.mean(amplitude))
-
-
-def _with_error(snap: RunnerSnapshot, error: str) -> RunnerSnapshot:
-    return dataclasses.replace(snap, error=error)

@@ -10,6 +10,7 @@ convention; the world frame is z up, the robot starts at the origin facing +x.
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -74,6 +75,17 @@ class RobotState:
     """Battery voltage [V] where the hardware reports it."""
     faults: tuple[str, ...] = ()
     """Active fault flags reported by the hardware (names), empty when all is well."""
+
+    @functools.cached_property
+    def base_pose_floats(self) -> tuple[float, ...]:
+        """The base pose as 7 Python floats: ``base_position`` x, y, z [m], then
+        ``base_orientation`` w, x, y, z.
+
+        For a control loop that reads the pose every tick (path length, fall detection): Python
+        floats cost less there than numpy arrays, and a backend that measures floats (the
+        simulation) hands them over without building the arrays at all.
+        """
+        return (*self.base_position.tolist(), *self.base_orientation.tolist())
 
     @property
     def rpy(self) -> np.ndarray:
@@ -171,11 +183,22 @@ class Backend(ABC):
 
     def _check_target(self, q_target: np.ndarray) -> np.ndarray:
         q = np.asarray(q_target, dtype=float)
+        self._checked_target_values(q)
+        return q
+
+    def _checked_target_values(self, q_target: np.ndarray) -> list[float]:
+        """The 12 joint targets of ``q_target`` (4, 3) as Python floats, leg by leg (what a
+        simulator's or a link's API takes), after the checks of :meth:`_check_target`."""
+        q = np.asarray(q_target, dtype=float)
         if q.shape != (NUM_LEGS, JOINTS_PER_LEG):
             raise BackendError(f"joint targets: expected shape (4, 3), got {q.shape}")
+        # The four rows (the shape is checked) unpacked into one list: cheaper than q.ravel(),
+        # which copies a view into a wider array (the generator's output), or a comprehension.
+        r0, r1, r2, r3 = q.tolist()
+        values = [*r0, *r1, *r2, *r3]
         # A sum of Python floats is NaN or infinite when a term is (cheaper than a numpy
         # reduction in the control loop); only then is the exact test needed (finite values
         # can overflow the sum).
-        if not math.isfinite(sum(q.ravel().tolist())) and not np.isfinite(q).all():
+        if not math.isfinite(sum(values)) and not np.isfinite(q).all():
             raise BackendError("joint targets: NaN or infinite values are never sent")
-        return q
+        return values

@@ -49,12 +49,15 @@ from gaitlab.backends.pybullet_loading import (
     pybullet_errors,
 )
 from gaitlab.backends.pybullet_state import (
+    JointReadings,
     LegTables,
     PyBulletState,
-    body_origin_state,
+    body_origin_pose,
     compose,
     invert,
     joint_arrays,
+    joint_readings,
+    turned_less_than,
 )
 from gaitlab.core.jit import ensure_entry
 from gaitlab.core.leg_velocity import foot_point_velocities
@@ -107,6 +110,7 @@ give the shank a collision mesh that reaches down beside the foot sphere."""
 PLANE_URDF = "plane.urdf"
 """The ground, from ``pybullet_data``."""
 
+_ANY_LINK = -2  # getContactPoints' linkIndexA and linkIndexB: contacts of every link (its default)
 _CONTACT_LINK_A = 3  # index of linkIndexA in a getContactPoints() tuple
 _CONTACT_POSITION_ON_A = 5  # index of positionOnA in a getContactPoints() tuple
 _CONTACT_NORMAL_FORCE = 9  # index of normalForce in a getContactPoints() tuple
@@ -240,6 +244,10 @@ class PyBulletBackend(Backend):
             raise
         self._physics_steps = 0
         self._state: RobotState | None = None
+        self._com_pose_before: tuple[Any, Any] | None = None
+        """PyBullet's base pose one physics step before the world as it is now, or None when
+        not known (the base velocity is then queried instead of derived from two poses): after
+        a reset (the robot was placed), bare physics steps, or with several physics substeps."""
 
     # ------------------------------------------------------------------ scene
 
@@ -326,26 +334,28 @@ class PyBulletBackend(Backend):
         )
         self._com_to_link = invert(*self._link_to_com)
 
-        # The hot path: bound once (BulletClient would build a partial on every call).
+        # The hot path: bound once (BulletClient would build a partial on every call), every
+        # argument positional (keywords cost a dictionary per call and a slower parse: 1.2 us of
+        # the motor command, 0.4 to 1 us of each query, measured in the loop), in the order of
+        # PyBullet's keyword lists.
         bind = functools.partial
         self._set_motors = bind(
-            pb.setJointMotorControlArray,
-            robot,
-            self._joint_indices,
-            pb.POSITION_CONTROL,
-            forces=self.effort_limits.ravel().tolist(),
-            positionGains=[self.position_gain] * len(names),
-            velocityGains=[self.velocity_gain] * len(names),
-            physicsClientId=cid,
+            pb.setJointMotorControlArray, robot, self._joint_indices, pb.POSITION_CONTROL
         )
-        self._step_simulation = bind(pb.stepSimulation, physicsClientId=cid)
-        self._get_base_pose = bind(pb.getBasePositionAndOrientation, robot, physicsClientId=cid)
-        self._get_base_velocity = bind(pb.getBaseVelocity, robot, physicsClientId=cid)
-        self._get_joint_states = bind(
-            pb.getJointStates, robot, self._joint_indices, physicsClientId=cid
+        """Called with the 12 target positions and :attr:`_motor_settings`."""
+        self._motor_settings = (
+            [0.0] * len(names),  # target velocities: PyBullet's default, 0
+            self.effort_limits.ravel().tolist(),  # forces
+            [self.position_gain] * len(names),  # position gains
+            [self.velocity_gain] * len(names),  # velocity gains
+            cid,
         )
+        self._step_simulation = bind(pb.stepSimulation, cid)
+        self._get_base_pose = bind(pb.getBasePositionAndOrientation, robot, cid)
+        self._get_base_velocity = bind(pb.getBaseVelocity, robot, cid)
+        self._get_joint_states = bind(pb.getJointStates, robot, self._joint_indices, cid)
         self._get_contacts = bind(
-            pb.getContactPoints, bodyA=robot, bodyB=self._plane, physicsClientId=cid
+            pb.getContactPoints, robot, self._plane, _ANY_LINK, _ANY_LINK, cid
         )
         ensure_entry(foot_point_velocities)
         self._legs = LegTables.of(model.chains, np.asarray(model.foot_radius))
@@ -401,9 +411,10 @@ class PyBulletBackend(Backend):
         pb.resetBaseVelocity(robot, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=cid)
         for index, angle in zip(self._joint_indices, q.ravel().tolist(), strict=True):
             pb.resetJointState(robot, index, angle, 0.0, physicsClientId=cid)
-        self._set_motors(targetPositions=q.ravel().tolist())
+        self._set_motors(q.ravel().tolist(), *self._motor_settings)
         pb.performCollisionDetection(physicsClientId=cid)  # drop the old pose's contacts
         self._physics_steps = 0
+        self._com_pose_before = None  # the robot was placed, not moved by a step
         return self._read_state()
 
     def step(self, q_target: np.ndarray) -> RobotState:
@@ -413,12 +424,12 @@ class PyBulletBackend(Backend):
             BackendError: NaN/inf or wrongly shaped targets (nothing is applied), a closed
                 backend, or no :meth:`reset` yet.
         """
-        q = self._check_target(q_target)
+        targets = self._checked_target_values(q_target)
         pb = self._live()
         if self._state is None:
             raise BackendError("call reset() before step()")
         try:
-            self._set_motors(targetPositions=q.ravel().tolist())
+            self._set_motors(targets, *self._motor_settings)
             for _ in range(self.physics_substeps):
                 self._step_simulation()
             self._physics_steps += self.physics_substeps
@@ -440,6 +451,7 @@ class PyBulletBackend(Backend):
         step = self._step_simulation
         for _ in range(int(n)):
             step()
+        self._com_pose_before = None  # the last reading is no longer one step ago
         if saved is None:
             self._physics_steps += int(n)
         else:
@@ -489,29 +501,44 @@ class PyBulletBackend(Backend):
         return position + self.model.forward_kinematics(q) @ rotation.T
 
     def _read_state(self) -> RobotState:
-        """The state now: four PyBullet queries, converted as little as the tick needs (the
-        base pose and velocity and the contacts here, the rest when read: PyBulletState)."""
-        base = body_origin_state(
-            self._get_base_pose(), self._get_base_velocity(), self._com_to_link
-        )
-        joint_states = self._get_joint_states()
-        foot_contact, body_contact = self._contacts(base, joint_states)
+        """The state now: three or four PyBullet queries (every one in this tick: a reading is
+        never deferred to a later state of the world), converted as little as the tick needs
+        (the base pose and the contacts here, the rest when read: PyBulletState).
+
+        The base velocity is the fourth: after one physics step from a known pose it follows
+        from the two poses, exactly as Bullet integrated it
+        (:func:`~gaitlab.backends.pybullet_state.com_velocity_from_poses`), and is derived
+        when read instead of queried.
+        """
+        com_pose = self._get_base_pose()
+        before = self._com_pose_before
+        com_velocity = None
+        if before is None or not turned_less_than(before[1], com_pose[1]):
+            com_velocity = self._get_base_velocity()
+        # Only one physics step per tick makes this tick's pose the next one's "before".
+        self._com_pose_before = com_pose if self.physics_substeps == 1 else None
+        joints = joint_readings(self._get_joint_states())
+        foot_contact, body_contact = self._contacts(com_pose, joints)
         return PyBulletState.from_readings(
             t=self._physics_steps * self.physics_timestep,
-            base=base,
+            com_pose=com_pose,
+            com_velocity=com_velocity,
+            link_in_com=self._com_to_link,
+            com_pose_before=before,
+            timestep=self.physics_timestep,
             foot_contact=foot_contact,
             body_contact=body_contact,
-            joint_states=joint_states,
+            joints=joints,
             legs=self._legs,
         )
 
     def _contacts(
-        self, base: tuple[float, ...], joint_states: tuple[tuple[Any, ...], ...]
+        self, com_pose: tuple[Any, Any], joints: JointReadings
     ) -> tuple[list[bool], bool]:
         """4 flags, feet touching the ground, and whether another link does, from the contact points
-        between the robot and the plane that carry a load (``base``: the body origin state of
-        :func:`body_origin_state`, ``joint_states`` the joint reading, used only for a point on a
-        link other than a foot, see :data:`FOOT_CONTACT_MARGIN`)."""
+        between the robot and the plane that carry a load (``com_pose``: PyBullet's base pose,
+        ``joints`` the joint readings, used only for a point on a link other than a foot,
+        see :data:`FOOT_CONTACT_MARGIN`)."""
         foot_contact = [False] * NUM_LEGS
         elsewhere: list[tuple[float, float, float]] = []
         foot_of_link = self._foot_of_link
@@ -525,7 +552,8 @@ class PyBulletBackend(Backend):
                 foot_contact[leg] = True
         body_contact = False
         if elsewhere:  # rare on most robots: only then are the feet located
-            q = joint_arrays(joint_states)[0]
+            q = joint_arrays(joints)[0]
+            base = body_origin_pose(com_pose, self._com_to_link)
             feet = self._feet_in_world(q, np.array(base[0:3]), base[3:7])
             for point in elsewhere:
                 distance = np.linalg.norm(feet - np.asarray(point), axis=1)

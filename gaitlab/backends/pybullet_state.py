@@ -5,8 +5,9 @@ scene: pose arithmetic on PyBullet's x, y, z, w quaternions (PyBullet's own
 ``multiplyTransforms`` works in single precision), the body link origin from the centre-of-mass
 frame PyBullet reports, and :class:`PyBulletState`, which converts what most ticks never read
 only when it is first read. Foot velocities are derived from the joint and base readings (the
-leg chains' kinematics, :func:`foot_velocities`) instead of a fifth query per tick. Imports
-neither PyBullet nor anything else heavy.
+leg chains' kinematics, :func:`foot_velocities`) instead of a fifth query per tick, and the base
+velocity from two consecutive base poses (:func:`com_velocity_from_poses`) instead of a fourth.
+Imports neither PyBullet nor anything else heavy.
 
 Why lazy: at 300 Hz the simulation's real-time loop publishes every state, yet the web page
 looks at one in ten and only the gait-quality metrics read joint rates, torques, contacts and
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -33,11 +35,17 @@ __all__ = [
     "PyBulletState",
     "Quaternion",
     "Vector",
+    "MAX_DERIVED_TURN",
+    "body_origin_pose",
     "body_origin_state",
+    "com_velocity_from_poses",
     "compose",
     "foot_velocities",
     "invert",
+    "JointReadings",
     "joint_arrays",
+    "joint_readings",
+    "turned_less_than",
 ]
 
 Vector = tuple[float, float, float]
@@ -86,6 +94,34 @@ def invert(position: Vector, orientation: Quaternion) -> tuple[Vector, Quaternio
     return (-r[0], -r[1], -r[2]), inverse
 
 
+def body_origin_pose(
+    com_pose: tuple[Vector, Quaternion], link_in_com: tuple[Vector, Quaternion]
+) -> tuple[float, ...]:
+    """The body link origin's pose from PyBullet's pose of the base centre-of-mass frame.
+
+    Args:
+        com_pose: ``getBasePositionAndOrientation``: position [m], x-y-z-w orientation.
+        link_in_com: the body link frame in the centre-of-mass frame (position, x-y-z-w).
+
+    Returns:
+        7 floats, world frame: origin position (3) [m], orientation w, x, y, z (4)
+        (:attr:`RobotState.base_pose_floats`). ``compose`` and ``_quat_rotate`` written out in
+        one function: this runs every tick.
+    """
+    (cx, cy, cz), (x, y, z, w) = com_pose
+    (px, py, pz), (bx, by, bz, bw) = link_in_com
+    tx, ty, tz = 2 * (y * pz - z * py), 2 * (z * px - x * pz), 2 * (x * py - y * px)
+    return (
+        cx + (px + w * tx + y * tz - z * ty),
+        cy + (py + w * ty + z * tx - x * tz),
+        cz + (pz + w * tz + x * ty - y * tx),
+        w * bw - x * bx - y * by - z * bz,
+        w * bx + x * bw + y * bz - z * by,
+        w * by - x * bz + y * bw + z * bx,
+        w * bz + x * by - y * bx + z * bw,
+    )
+
+
 def body_origin_state(
     com_pose: tuple[Vector, Quaternion],
     com_velocity: tuple[Vector, Vector],
@@ -101,25 +137,14 @@ def body_origin_state(
 
     Returns:
         13 floats in :class:`RobotState`'s order, world frame: origin position (3) [m],
-        orientation w, x, y, z (4), origin velocity (3) [m/s], angular velocity (3) [rad/s].
-        The origin is a point of the rigid base: v = v_com + omega x r, r = R_com p_link.
-        ``compose`` and ``_quat_rotate`` written out in one function: this runs every tick.
+        orientation w, x, y, z (4) (:func:`body_origin_pose`), origin velocity (3) [m/s],
+        angular velocity (3) [rad/s]. The origin is a point of the rigid base:
+        v = v_com + omega x r, r = R_com p_link.
     """
-    (cx, cy, cz), (x, y, z, w) = com_pose
     (vx, vy, vz), (wx, wy, wz) = com_velocity
-    (px, py, pz), (bx, by, bz, bw) = link_in_com
-    tx, ty, tz = 2 * (y * pz - z * py), 2 * (z * px - x * pz), 2 * (x * py - y * px)
-    rx = px + w * tx + y * tz - z * ty
-    ry = py + w * ty + z * tx - x * tz
-    rz = pz + w * tz + x * ty - y * tx
+    rx, ry, rz = _quat_rotate(com_pose[1], link_in_com[0])
     return (
-        cx + rx,
-        cy + ry,
-        cz + rz,
-        w * bw - x * bx - y * by - z * bz,
-        w * bx + x * bw + y * bz - z * by,
-        w * by - x * bz + y * bw + z * bx,
-        w * bz + x * by - y * bx + z * bw,
+        *body_origin_pose(com_pose, link_in_com),
         vx + (wy * rz - wz * ry),
         vy + (wz * rx - wx * rz),
         vz + (wx * ry - wy * rx),
@@ -129,15 +154,74 @@ def body_origin_state(
     )
 
 
-def joint_arrays(joint_states: tuple[tuple[Any, ...], ...]) -> np.ndarray:
-    """(3, 4, 3) joint angles [rad], velocities [rad/s] and applied motor torques [N m] from a
-    ``getJointStates`` reading of the 12 leg joints in gaitlab's order.
+MAX_DERIVED_TURN = 0.5
+"""Largest rotation of the base in one physics step [rad] (150 rad/s at 300 Hz) for which its
+velocity is derived from its poses (:func:`com_velocity_from_poses`); beyond it the backend asks
+PyBullet. Bullet caps the rotation it integrates in a step at pi/4 (``ANGULAR_MOTION_THRESHOLD``),
+and a capped step no longer tells the angular velocity."""
+_COS_HALF_MAX_TURN = math.cos(0.5 * MAX_DERIVED_TURN)
+
+
+def turned_less_than(before: Quaternion, after: Quaternion) -> bool:
+    """True if the rotation from x-y-z-w orientation ``before`` to ``after`` is smaller than
+    :data:`MAX_DERIVED_TURN` (|q0 . q1| is the cosine of half the angle between unit
+    quaternions: a test cheap enough for every tick)."""
+    ax, ay, az, aw = before
+    bx, by, bz, bw = after
+    return abs(ax * bx + ay * by + az * bz + aw * bw) > _COS_HALF_MAX_TURN
+
+
+def com_velocity_from_poses(
+    before: tuple[Vector, Quaternion], after: tuple[Vector, Quaternion], timestep: float
+) -> tuple[Vector, Vector]:
+    """The base centre of mass's velocity at the end of one physics step, as
+    ``getBaseVelocity`` reports it (linear [m/s], angular [rad/s], world frame), from its poses
+    (``getBasePositionAndOrientation``) before and after the step of ``timestep`` [s].
+
+    Bullet integrates a multibody's base with semi-implicit Euler
+    (``btMultiBody::stepPositionsMultiDof``): the step moves the centre of mass by ``timestep``
+    times the new velocity, and turns the base by the exponential map of ``timestep`` times the
+    new angular velocity. Inverted: v = (p1 - p0) / h, and omega = axis * angle / h of the
+    world-frame rotation q1 q0^-1. Equal to the query to rounding (1e-14;
+    tests/test_pybullet_velocity.py) for a step that turned less than :data:`MAX_DERIVED_TURN`.
+    """
+    (x0, y0, z0), (qx, qy, qz, qw) = before
+    (x1, y1, z1), orientation = after
+    x, y, z, w = _quat_multiply(orientation, (-qx, -qy, -qz, qw))
+    if w < 0.0:  # the same rotation, the short way round
+        x, y, z, w = -x, -y, -z, -w
+    sine = math.sqrt(x * x + y * y + z * z)  # sin(angle / 2)
+    scale = 2.0 * math.atan2(sine, w) / (sine * timestep) if sine > 0.0 else 0.0
+    return (
+        ((x1 - x0) / timestep, (y1 - y0) / timestep, (z1 - z0) / timestep),
+        (x * scale, y * scale, z * scale),
+    )
+
+
+JointReadings = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]
+"""Angles [rad], rates [rad/s] and applied motor torques [N m] of the 12 leg joints in
+gaitlab's order: three tuples of 12 floats (:func:`joint_readings`)."""
+
+
+def joint_readings(joint_states: tuple[tuple[Any, ...], ...]) -> JointReadings:
+    """What a state keeps of a ``getJointStates`` reading of the 12 leg joints.
+
+    A reading is (position, velocity, reaction forces (6), applied motor torque) per joint: 133
+    objects, of which the reaction forces (never read) are the larger part. Kept whole, they
+    would be freed one tick later, after a physics step has evicted them from the caches (each
+    a miss); dropped here, in the tick, they are freed while still cached.
+    """
+    position, velocity, _, torque = zip(*joint_states, strict=True)
+    return position, velocity, torque
+
+
+def joint_arrays(joints: JointReadings) -> np.ndarray:
+    """(3, 4, 3) joint angles [rad], velocities [rad/s] and applied motor torques [N m] from
+    :func:`joint_readings`.
 
     One array, each (4, 3) block contiguous: ``q, qd, tau = joint_arrays(...)``.
     """
-    # A reading is (position, velocity, reaction forces (6), applied motor torque) per joint.
-    position, velocity, _, torque = zip(*joint_states, strict=True)
-    return np.array((position, velocity, torque)).reshape(3, NUM_LEGS, JOINTS_PER_LEG)
+    return np.array(joints).reshape(3, NUM_LEGS, JOINTS_PER_LEG)
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,72 +269,98 @@ def foot_velocities(joints: np.ndarray, base: np.ndarray, legs: LegTables) -> np
 
 
 class PyBulletState(RobotState):
-    """A :class:`RobotState` built from PyBullet's readings of one tick, whose joint arrays
-    (``q``, ``joint_velocity``, ``joint_torque``: one conversion for the three),
-    ``foot_contact`` and ``foot_velocity`` are converted when first read.
+    """A :class:`RobotState` built from PyBullet's readings of one tick, whose arrays are
+    converted when first read: the joint arrays (``q``, ``joint_velocity``, ``joint_torque``:
+    one conversion for the three), the base arrays (``base_position``, ``base_orientation``,
+    ``base_linear_velocity``, ``base_angular_velocity``: one for the four), ``foot_contact`` and
+    ``foot_velocity``.
 
     Only the conversion is deferred, never a query: the raw readings are taken in the tick
     (immutable tuples), so a reader in any thread, at any later time, gets the value of that
-    tick, equal to the eager one. The base pose and velocities and ``body_contact`` (which the
-    runner reads every tick) are ordinary fields. ``dataclasses.replace`` gives a state with
-    every value filled in; a pickled (or copied) state is a plain :class:`RobotState` with the
-    values converted, so the raw tuples never cross a process boundary.
+    tick, equal to the eager one. What the runner reads every tick is stored as it is built:
+    ``body_contact`` and the base pose as floats (:attr:`RobotState.base_pose_floats`). The
+    fields a simulation always reports the same way (``orientation_valid``, no
+    ``battery_voltage``, no ``faults``) are the class's. ``dataclasses.replace`` gives a state
+    with every value filled in; a pickled (or copied) state is a plain :class:`RobotState` with
+    the values converted, so the raw tuples never cross a process boundary.
 
     Build with :meth:`from_readings`.
     """
 
     lazy_fields: ClassVar[frozenset[str]] = frozenset(
-        {"q", "joint_velocity", "joint_torque", "foot_contact", "foot_velocity"}
+        {
+            "q",
+            "joint_velocity",
+            "joint_torque",
+            "base_position",
+            "base_orientation",
+            "base_linear_velocity",
+            "base_angular_velocity",
+            "foot_contact",
+            "foot_velocity",
+        }
     )
     """The fields converted when first read."""
+    constant_fields: ClassVar[frozenset[str]] = frozenset(
+        {"orientation_valid", "battery_voltage", "faults"}
+    )
+    """The fields every simulated state has the same value of (:class:`RobotState`'s
+    defaults: orientation measured, no battery, no faults), read from the class."""
 
     @classmethod
     def from_readings(
         cls,
         *,
         t: float,
-        base: tuple[float, ...],
+        com_pose: tuple[Vector, Quaternion],
+        com_velocity: tuple[Vector, Vector] | None,
+        link_in_com: tuple[Vector, Quaternion],
+        com_pose_before: tuple[Vector, Quaternion] | None = None,
+        timestep: float = 0.0,
         foot_contact: list[bool],
         body_contact: bool,
-        joint_states: tuple[tuple[Any, ...], ...],
+        joints: JointReadings,
         legs: LegTables,
     ) -> PyBulletState:
         """The state of one tick.
 
         Args:
             t: simulated time [s].
-            base: :func:`body_origin_state`'s 13 floats.
+            com_pose, com_velocity, link_in_com: as :func:`body_origin_state` takes them;
+                ``com_velocity`` None: derived from ``com_pose_before``, the pose one physics
+                step of ``timestep`` [s] earlier (:func:`com_velocity_from_poses`), when read.
             foot_contact: 4 flags, feet touching the ground (converted when read).
             body_contact: another link touches the ground.
-            joint_states: ``getJointStates`` of the 12 leg joints (see :func:`joint_arrays`).
+            joints: the 12 leg joints (:func:`joint_readings`), converted when read.
             legs: the leg geometry, for :func:`foot_velocities`.
         """
         # Not through the dataclass __init__: it would set the lazy fields, and costs as much
         # as the rest of the conversion (tests/test_pybullet_backend.py checks that every
         # other field of RobotState is given).
-        base_array = np.array(base)
         return frozen_instance(
             cls,
             {
                 "t": t,
-                "base_position": base_array[0:3],
-                "base_orientation": base_array[3:7],
-                "base_linear_velocity": base_array[7:10],
-                "base_angular_velocity": base_array[10:13],
-                "orientation_valid": True,
+                "base_pose_floats": body_origin_pose(com_pose, link_in_com),
                 "_foot_contact": foot_contact,
                 "body_contact": body_contact,
-                "battery_voltage": None,
-                "faults": (),
-                "_joint_states": joint_states,
-                "_base": base_array,
+                "_joints_read": joints,
+                "_base_readings": (com_pose, com_velocity, link_in_com, com_pose_before, timestep),
                 "_legs": legs,
             },
         )
 
     @functools.cached_property
     def _joints(self) -> np.ndarray:
-        return joint_arrays(self.__dict__["_joint_states"])
+        return joint_arrays(self.__dict__["_joints_read"])
+
+    @functools.cached_property
+    def _base(self) -> np.ndarray:
+        """(13,) :func:`body_origin_state`."""
+        com_pose, com_velocity, link_in_com, before, timestep = self.__dict__["_base_readings"]
+        if com_velocity is None:
+            com_velocity = com_velocity_from_poses(before, com_pose, timestep)
+        return np.array(body_origin_state(com_pose, com_velocity, link_in_com))
 
     @functools.cached_property
     def q(self) -> np.ndarray:  # type: ignore[override]
@@ -268,6 +378,26 @@ class PyBulletState(RobotState):
         return self._joints[2]
 
     @functools.cached_property
+    def base_position(self) -> np.ndarray:  # type: ignore[override]
+        """(3,) base (body link) origin in the world frame [m]."""
+        return self._base[0:3]
+
+    @functools.cached_property
+    def base_orientation(self) -> np.ndarray:  # type: ignore[override]
+        """(4,) base orientation, quaternion w, x, y, z (world from body)."""
+        return self._base[3:7]
+
+    @functools.cached_property
+    def base_linear_velocity(self) -> np.ndarray:  # type: ignore[override]
+        """(3,) base velocity in the world frame [m/s]."""
+        return self._base[7:10]
+
+    @functools.cached_property
+    def base_angular_velocity(self) -> np.ndarray:  # type: ignore[override]
+        """(3,) base angular velocity in the world frame [rad/s]."""
+        return self._base[10:13]
+
+    @functools.cached_property
     def foot_contact(self) -> np.ndarray:  # type: ignore[override]
         """(4,) True where the foot touches the ground."""
         return np.array(self.__dict__["_foot_contact"], dtype=bool)
@@ -275,7 +405,7 @@ class PyBulletState(RobotState):
     @functools.cached_property
     def foot_velocity(self) -> np.ndarray | None:  # type: ignore[override]
         """(4, 3) velocity of each foot's lowest point in the world frame [m/s]."""
-        return foot_velocities(self._joints, self.__dict__["_base"], self.__dict__["_legs"])
+        return foot_velocities(self._joints, self._base, self.__dict__["_legs"])
 
     def __reduce__(self) -> tuple[type[RobotState], tuple[Any, ...]]:
         # Pickle and copy as the plain state, values converted.
