@@ -137,7 +137,7 @@ def rk4_block(z, cpg, first, count, substeps, h, work):  # pragma: no cover - co
     """``substeps`` RK4 steps of length h for robots first .. first + count - 1 of z (N, 4)
     complex, in place.
 
-    ``work`` is a (RK4_WORK_ROWS, >= count) scratch block: the block's coefficients,
+    ``work`` is a (RK4_WORK_ROWS, BLOCK_ROBOTS) scratch block: the block's coefficients,
     then state, stage state, stage derivative and accumulator (8 rows each).
     """
     coef = work[:CPG_COLUMNS]
@@ -180,9 +180,9 @@ def rk4_block(z, cpg, first, count, substeps, h, work):  # pragma: no cover - co
 def cpg_step(z, cpg, dt, substeps, phase):  # pragma: no cover - compiled
     """The CPG alone: ``substeps`` RK4 steps of dt / substeps for z (N, 4), in place; the new
     phases (eq. 5) into ``phase`` (N, 4)."""
+    work = np.empty((RK4_WORK_ROWS, BLOCK_ROBOTS))
     h = dt / substeps
     count = z.shape[0]
-    work = np.empty((RK4_WORK_ROWS, min(BLOCK_ROBOTS, count)))
     for first in range(0, count, BLOCK_ROBOTS):
         rk4_block(z, cpg, first, min(BLOCK_ROBOTS, count - first), substeps, h, work)
     for n in range(count):

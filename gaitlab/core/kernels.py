@@ -155,7 +155,7 @@ def _tick(
     for block in prange((count + BLOCK_ROBOTS - 1) // BLOCK_ROBOTS):
         first = block * BLOCK_ROBOTS
         robots = min(BLOCK_ROBOTS, count - first)
-        work = np.empty((RK4_WORK_ROWS, robots))  # one robot: 56 doubles, not 56 rows of 64
+        work = np.empty((RK4_WORK_ROWS, BLOCK_ROBOTS))
         scratch = np.empty((1, _LEGS, 3))
         q = np.empty((1, _LEGS, 3))
         within = np.empty((1, _LEGS), dtype=np.bool_)
