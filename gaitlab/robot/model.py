@@ -149,21 +149,10 @@ class RobotModel:
         path = Path(path)
         urdf, xml_problem = load_urdf(path)
         try:
-            legs = read_legs(path, urdf)
-            model = cls(
-                name=name or legs.robot_name or path.stem,
-                chains=legs.chains,
-                joint_names=legs.joint_names,
-                actuated_joint_names=legs.actuated_joint_names,
-                foot_links=legs.foot_links,
-                foot_radius=legs.foot_radius,
-                effort_limits=legs.effort_limits,
-                velocity_limits=legs.velocity_limits,
-                body_link=legs.body_link,
-                urdf_leg_names=legs.urdf_leg_names,
-                urdf_path=path,
-                mass=legs.mass,
-            )
+            fields = read_legs(path, urdf)
+            if name:
+                fields["name"] = name
+            model = cls(urdf_path=path, **fields)
         except RobotModelError as exc:
             if xml_problem is None:
                 raise

@@ -19,6 +19,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yourdfpy
@@ -27,7 +28,7 @@ from gaitlab.core.kinematics import LegChains
 from gaitlab.core.legs import IS_FRONT, IS_LEFT, JOINTS_PER_LEG, LEG_NAMES, NUM_LEGS
 from gaitlab.errors import KinematicsError, RobotModelError
 
-__all__ = ["UrdfLegs", "leg_index_for_corner", "leniency_notes", "read_legs"]
+__all__ = ["leg_index_for_corner", "leniency_notes", "read_legs"]
 
 _LEG_JOINT_TYPES = ("revolute", "continuous")
 _MIN_LINK_LENGTH = 1e-6  # [m]
@@ -53,27 +54,10 @@ class _FoundLeg:
     foot_radius: float
 
 
-@dataclass(frozen=True)
-class UrdfLegs:
-    """A URDF's four legs in paper order (:data:`~gaitlab.core.legs.LEG_NAMES`): what
-    :class:`~gaitlab.robot.model.RobotModel` is built from (its attributes of the same names)."""
-
-    chains: LegChains
-    joint_names: tuple[tuple[str, ...], ...]
-    actuated_joint_names: tuple[str, ...]
-    foot_links: tuple[str, ...]
-    foot_radius: np.ndarray
-    effort_limits: np.ndarray
-    velocity_limits: np.ndarray
-    body_link: str
-    urdf_leg_names: tuple[str, ...]
-    robot_name: str | None
-    """The URDF's robot name, None when empty."""
-    mass: float | None
-
-
-def read_legs(path: Path, urdf: yourdfpy.URDF) -> UrdfLegs:
-    """The four legs of a parsed URDF in paper order (the rules: module docstring).
+def read_legs(path: Path, urdf: yourdfpy.URDF) -> dict[str, Any]:
+    """The four legs of a parsed URDF in paper order (the rules: module docstring), as the
+    keyword arguments of :class:`~gaitlab.robot.model.RobotModel` (all but ``urdf_path``;
+    ``name`` is the URDF's robot name, else the file's stem).
 
     Raises:
         RobotModelError: the file does not describe four legs of three revolute joints (the
@@ -118,19 +102,19 @@ def read_legs(path: Path, urdf: yourdfpy.URDF) -> UrdfLegs:
     except KinematicsError as exc:  # _check_numbers should have named the joint already
         joints = ", ".join(j.name for leg in legs for j in leg.joints)
         raise RobotModelError(f"{path}: legs [{joints}]: {exc}") from exc
-    return UrdfLegs(
-        chains=chains,
-        joint_names=tuple(tuple(j.name for j in leg.joints) for leg in legs),
-        actuated_joint_names=tuple(urdf.actuated_joint_names),
-        foot_links=tuple(leg.foot_link for leg in legs),
-        foot_radius=np.array([leg.foot_radius for leg in legs]),
-        effort_limits=np.array([[_limit(j, "effort") for j in leg.joints] for leg in legs]),
-        velocity_limits=np.array([[_limit(j, "velocity") for j in leg.joints] for leg in legs]),
-        body_link=root,
-        urdf_leg_names=_urdf_leg_names(legs),
-        robot_name=robot.name or None,
-        mass=_total_mass(urdf),
-    )
+    return {
+        "name": robot.name or path.stem,
+        "chains": chains,
+        "joint_names": tuple(tuple(j.name for j in leg.joints) for leg in legs),
+        "actuated_joint_names": tuple(urdf.actuated_joint_names),
+        "foot_links": tuple(leg.foot_link for leg in legs),
+        "foot_radius": np.array([leg.foot_radius for leg in legs]),
+        "effort_limits": np.array([[_limit(j, "effort") for j in leg.joints] for leg in legs]),
+        "velocity_limits": np.array([[_limit(j, "velocity") for j in leg.joints] for leg in legs]),
+        "body_link": root,
+        "urdf_leg_names": _urdf_leg_names(legs),
+        "mass": _total_mass(urdf),
+    }
 
 
 def leniency_notes(urdf: yourdfpy.URDF, xml_problem: str | None) -> list[str]:
