@@ -10,8 +10,9 @@
   at one tick in ten): observers (the web UI) read :attr:`Runner.latest` whenever they like, get
   the snapshot of the newest tick (built on the first read) and never block the loop.
 * It runs as fast as possible (:meth:`run_for`, for experiments and tests) or locked to the wall
-  clock in a thread (:meth:`start`), sleeping to monotonic deadlines. A tick that ends after its
-  deadline is an overrun: counted and reported, never hidden.
+  clock in a thread (:meth:`start`, :mod:`gaitlab.app.realtime_loop`), sleeping to monotonic
+  deadlines. A tick that ends after its deadline is an overrun: counted and reported, never
+  hidden.
 * Before walking, the robot stands up gently: the backend is reset in a crouch with the feet on
   the ground, and the body is raised to the requested height along a smoothstep (no drop, no
   jump). The stride then grows from zero to full over :data:`GAIT_RAMP_TIME` (the gait's first
@@ -20,43 +21,38 @@
   (large roll or pitch, body too low, body on the ground) stop the gait.
 * A leg whose IK target is unreachable or outside its joint limits keeps its last good target
   (no garbage reaches the backend) and the failure is counted and shown.
-* Optional feedback, not in the paper (:mod:`gaitlab.core.feedback`): with non-zero posture or
-  heading gains, every running tick feeds the newest measured attitude (base orientation: the
-  IMU on hardware) to a :class:`~gaitlab.core.feedback.BalanceFeedback` and hands its foot
-  correction to the generator. With every gain 0 (the default) the loop is the paper's open loop,
-  bit for bit, and costs one flag test per tick. Gains are refused for a backend that measures no
-  orientation.
+* Optional feedback, not in the paper (:mod:`gaitlab.app.runner_feedback`): with non-zero
+  posture or heading gains, every running tick feeds the newest measured attitude to the
+  posture and heading feedback and hands its foot correction to the generator. With every gain
+  0 (the default) the loop is the paper's open loop, bit for bit, and costs one flag test per
+  tick.
+* What a tick publishes: :mod:`gaitlab.app.snapshot`.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import math
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, assert_never
 
 import numpy as np
 
 from gaitlab.app.modes import TRANSITIONS, Command, CommandMethods, RunMode, refusal
+from gaitlab.app.realtime_loop import RealTimeLoop
+from gaitlab.app.runner_feedback import RunnerFeedback
+from gaitlab.app.snapshot import RECORD_STATE, RunnerSnapshot, snapshot_of
 from gaitlab.backends.base import Backend, RobotState
 from gaitlab.core.feedback import (
-    Attitude,
     BalanceFeedback,
     FeedbackOutput,
-    FootCorrection,
-    commanded_yaw_rate,
 )
 from gaitlab.core.params import GaitParams
-from gaitlab.errors import GaitlabError, ParameterError
-from gaitlab.frozen import frozen_instance
-from gaitlab.realtime import raise_thread_priority
+from gaitlab.errors import GaitlabError
 from gaitlab.robot.generator import GaitGenerator, GaitSample, PreparedParams
 
 __all__ = [
@@ -82,79 +78,17 @@ fall."""
 _COS_MAX_TILT = math.cos(FALL_MAX_TILT)
 FALL_MIN_HEIGHT_FRACTION = 0.4
 """A body origin lower than this fraction of the body height is a fall."""
-MAX_CATCH_UP_TICKS = 5
-"""In real-time mode, a loop this many ticks behind skips ahead instead of bursting."""
 HISTORY_TICKS = 1200
 """Ticks of phase and contact history kept for observers (4 s at 300 Hz)."""
 MAX_JOG = 0.3
 """Largest calibration jog of a joint [rad]."""
 JOG_SPEED = 0.5
 """Speed at which a calibration jog is applied and removed [rad/s]."""
-CONTROL_RT_PRIORITY = 10
-"""SCHED_FIFO priority requested for the control thread where allowed (1..99; low on purpose)."""
-CONTROL_NICENESS = -10
-"""Niceness requested for the real-time control thread (lower = more CPU priority)."""
-GIL_SWITCH_INTERVAL = 2e-4
-"""Interpreter thread switch interval [s] while a real-time loop runs (Python's default: 5 ms)."""
 MIN_SPEED, MAX_SPEED = 0.05, 4.0
 """Allowed real-time speed factors (simulated seconds per wall second)."""
 
 
-@dataclass(frozen=True)
-class RunnerSnapshot:
-    """The state of the loop after one tick. Immutable; replaced as a whole every tick."""
-
-    tick: int
-    """Ticks since the last reset."""
-    t: float
-    """Backend time [s] (simulated time in a simulator)."""
-    mode: RunMode
-    params: GaitParams
-    """The parameters in force during this tick."""
-    sample: GaitSample | None
-    """The generator's output this tick (None while standing up or paused)."""
-    q_target: np.ndarray
-    """(4, 3) joint targets sent to the backend this tick [rad]."""
-    state: RobotState
-    """What the backend measured."""
-    overruns: int
-    """Real-time ticks that finished after their deadline, since the last reset."""
-    tick_rate: float
-    """Achieved control rate [Hz] (real-time mode; the nominal rate when running fast)."""
-    ik_failures: int
-    """Ticks in which some leg's target was unreachable or outside its joint limits."""
-    amplitude: float
-    """Fraction of the stride in force, 0 (standing) .. 1 (full gait)."""
-    fall: str | None
-    """Why the robot is considered fallen, or None."""
-    error: str | None = None
-    """The last error the loop caught (it keeps running), or None."""
-    feedback: FeedbackOutput | None = None
-    """What the posture and heading feedback did this tick, or None while it is off."""
-    path_length: float = 0.0
-    """Length of the path the base walked since the last reset, in the ground plane [m]
-    (:attr:`distance` is the straight line from the start)."""
-    jitter_p99: float = 0.0
-    """Real-time mode: 99th percentile of how late a tick started after its deadline [s],
-    over the last second (0 when running as fast as possible)."""
-
-    @property
-    def distance(self) -> float:
-        """Distance of the base from the start, in the ground plane [m]."""
-        return float(np.hypot(*self.state.base_position[:2]))
-
-    @property
-    def heading(self) -> float:
-        """Yaw of the base [rad]."""
-        return float(self.state.rpy[2])
-
-
-_FIELDS = tuple(field.name for field in dataclasses.fields(RunnerSnapshot))
-"""The order of a tick's record (:meth:`Runner._publish`): the snapshot's fields."""
-_STATE, _ERROR = _FIELDS.index("state"), _FIELDS.index("error")
-
-
-class Runner(CommandMethods):
+class Runner(RealTimeLoop, RunnerFeedback, CommandMethods):
     """Steps a :class:`GaitGenerator` (one robot) and a :class:`Backend` at the backend's rate.
 
     Args:
@@ -191,7 +125,8 @@ class Runner(CommandMethods):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._record: tuple[Any, ...] | None = None
-        """The newest tick's values, in the order of :data:`_FIELDS` (replaced every tick)."""
+        """The newest tick's values (:data:`~gaitlab.app.snapshot.RECORD_FIELDS`), replaced every
+        tick."""
         self._built: tuple[tuple[Any, ...], RunnerSnapshot] | None = None
         """A record and the snapshot built from it (:attr:`latest`)."""
         self._speed = 1.0
@@ -260,14 +195,14 @@ class Runner(CommandMethods):
         built = self._built
         if built is not None and built[0] is record:
             return built[1]
-        snap = frozen_instance(RunnerSnapshot, dict(zip(_FIELDS, record, strict=True)))
+        snap = snapshot_of(record)
         self._built = (record, snap)
         return snap
 
     def _last_state(self) -> RobotState | None:
         """What the backend measured in the newest tick."""
         record = self._record
-        return None if record is None else record[_STATE]
+        return None if record is None else record[RECORD_STATE]
 
     @property
     def speed(self) -> float:
@@ -553,79 +488,6 @@ class Runner(CommandMethods):
             log.warning("robot fell: %s", fall)
         self._publish(sample, state, error=None)
 
-    # -- feedback (not in the paper) ------------------------------------------------------------
-
-    def _check_feedback(self, params: GaitParams) -> None:
-        """Refuse feedback gains when the backend measures no body orientation."""
-        if not (params.posture_feedback or params.heading_feedback):
-            return
-        last = self._last_state()
-        if last is not None and not last.orientation_valid:
-            gains = [
-                name
-                for name in ("posture_gain", "posture_rate_gain", "heading_gain")
-                if getattr(params, name) > 0.0
-            ]
-            raise ParameterError(
-                f"{', '.join(gains)}: the {self.backend.name} backend reports no body "
-                "orientation (no IMU measurement), which the posture and heading feedback need; "
-                "set the feedback gains to 0"
-            )
-
-    def _restart_feedback(self) -> None:
-        """Feedback from scratch (reset, arm): gains ramp up again, heading reference unset."""
-        self._balance.reset()
-        self._feedback = None
-        self.generator.set_correction(None)
-        self._feedback_params_changed()
-
-    def _feedback_params_changed(self) -> None:
-        prepared = self.generator.prepared
-        params = prepared.params[0]
-        self._params = params  # for the snapshots: the generator's parameters change only here
-        self._feedback_on = (
-            params.posture_feedback or params.heading_feedback or self._balance.active
-        )
-        self._stance_time = math.pi / params.omega_sw
-        trajectory = prepared.trajectory
-        self._commanded_yaw_rate = commanded_yaw_rate(
-            trajectory.stride_vectors[0], trajectory.p_idle[0], self._stance_time
-        )
-
-    def _update_feedback(self) -> None:
-        """Feed the newest measurement to the feedback; hand its correction to the generator."""
-        state = self._last_state()
-        if state is None:
-            return
-        prepared = self.generator.prepared
-        params = prepared.params[0]
-        suspended = None
-        if not state.orientation_valid:
-            suspended = (
-                f"feedback suspended: the {self.backend.name} backend measures no orientation"
-            )
-        out = self._balance.update(
-            params,
-            Attitude.from_measurement(state.rpy, state.base_angular_velocity),
-            commanded_yaw_rate=self._commanded_yaw_rate,
-            amplitude=self._amplitude,
-            suspended=suspended,
-        )
-        if not self._balance.active:  # switched off (or suspended) and faded out
-            self.generator.set_correction(None)
-            self._feedback = None if suspended is None else out
-            self._feedback_on = params.posture_feedback or params.heading_feedback
-            return
-        self._feedback = out
-        self.generator.set_correction(
-            FootCorrection.build(
-                np.array([out.levelling]),
-                np.array([out.yaw_rate]),
-                p_idle=prepared.trajectory.p_idle,
-                stance_time=np.array([self._stance_time]),
-            )
-        )
-
     def _paused_target(self) -> np.ndarray:
         """The held pose plus the calibration jog, which moves at most JOG_SPEED."""
         limit = JOG_SPEED * self.backend.dt
@@ -688,7 +550,7 @@ class Runner(CommandMethods):
     def _publish(self, sample: GaitSample | None, state: RobotState, *, error: str | None) -> None:
         feedback = self._feedback
         feedback_error = None if feedback is None else feedback.suspended
-        # Every field, in the order of _FIELDS (tests/test_runner_snapshots.py checks each
+        # Every field, in the order of RECORD_FIELDS (tests/test_runner_snapshots.py checks each
         # value): a tuple here, the snapshot when read (latest).
         self._record = (
             self._tick,  # tick
@@ -720,74 +582,6 @@ class Runner(CommandMethods):
         snap = self.latest
         assert snap is not None
         return snap
-
-    # -- real time --------------------------------------------------------------------------
-
-    def start(self) -> None:
-        """Run the loop in a background thread, locked to the wall clock."""
-        if self._thread is not None:
-            raise GaitlabError("runner already started")
-        # The GIL is handed between threads every 5 ms by default: longer than a 300 Hz tick,
-        # so a busy render or UI thread would make the control loop miss deadlines.
-        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL))
-        self._stop.clear()
-        self._thread = threading.Thread(
-            target=self._realtime_loop, name="gaitlab-control", daemon=True
-        )
-        self._thread.start()
-
-    def stop(self, timeout: float = 2.0) -> None:
-        """Stop the real-time loop (idempotent)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            self._thread = None
-
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def _raise_priority(self) -> None:
-        """Best effort: give the control thread a higher CPU priority than the rest (a browser
-        rendering on the same machine, the UI threads): SCHED_FIFO at a low real-time priority
-        where allowed (root or CAP_SYS_NICE; ``GAITLAB_RT=0`` turns it off), else a lower
-        niceness, else nothing. Measured with a software-rendered browser on the same 2 cores:
-        overruns 6-9 % at normal priority, 2-3 % with SCHED_FIFO."""
-        if raise_thread_priority(CONTROL_RT_PRIORITY, CONTROL_NICENESS) == "none":
-            log.debug("control thread priority unchanged (no permission)")
-
-    def _realtime_loop(self) -> None:
-        self._raise_priority()
-        clock = time.monotonic
-        next_deadline = clock() + self.backend.dt / self._speed
-        window_start, window_ticks = clock(), 0
-        lateness: list[float] = []
-        while not self._stop.is_set():
-            lateness.append(max(0.0, clock() - (next_deadline - self.backend.dt / self._speed)))
-            try:
-                self._tick_once()
-            except Exception as exc:  # the loop must survive anything a tick throws
-                log.exception("control tick failed")
-                record = self._record
-                if record is not None:
-                    error = f"{type(exc).__name__}: {exc}"
-                    self._record = (*record[:_ERROR], error, *record[_ERROR + 1 :])
-            dt = self.backend.dt / self._speed
-            now = clock()
-            if now > next_deadline:
-                self._overruns += 1
-                if now - next_deadline > MAX_CATCH_UP_TICKS * dt:
-                    next_deadline = now  # too far behind: resynchronise instead of bursting
-            window_ticks += 1
-            if now - window_start >= 1.0:
-                self._rate = window_ticks / (now - window_start)
-                window_start, window_ticks = now, 0
-                self._jitter_p99 = float(np.percentile(lateness, 99))
-                lateness.clear()
-            delay = next_deadline - clock()
-            if delay > 0:
-                self._stop.wait(delay)
-            next_deadline += dt
 
 
 def _checked_jog(offsets: object) -> np.ndarray:
