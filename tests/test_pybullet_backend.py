@@ -20,6 +20,7 @@ from gaitlab.robot.model import RobotModel
 pytest.importorskip("pybullet")
 
 from gaitlab.backends.pybullet_backend import PyBulletBackend  # noqa: E402
+from gaitlab.backends.pybullet_state import points_to_world  # noqa: E402
 
 STAND_HEIGHT = 0.27  # [m], the A1 body height of Table 2
 CONTROL_RATE = 300  # [Hz]
@@ -440,11 +441,12 @@ def test_foot_velocity_is_that_of_the_foot_point(a1: RobotModel):
         omega = np.concatenate([[0.0], s.base_angular_velocity])
         turned = s.base_orientation + 0.5 * eps * quat_multiply(omega, s.base_orientation)
         turned /= np.linalg.norm(turned)
-        before = backend._feet_in_world(s.q, s.base_position, tuple(s.base_orientation))
-        after = backend._feet_in_world(
-            s.q + eps * s.joint_velocity,
+        fk = point_feet.forward_kinematics
+        before = points_to_world(fk(s.q), s.base_position, s.base_orientation)
+        after = points_to_world(
+            fk(s.q + eps * s.joint_velocity),
             s.base_position + eps * s.base_linear_velocity,
-            tuple(turned),
+            turned,
         )
         np.testing.assert_allclose((after - before) / eps, s.foot_velocity, atol=1e-4)
     assert max(np.abs(s.foot_velocity).max() for s in states) > 0.3  # swing feet move

@@ -47,6 +47,7 @@ from gaitlab.backends.pybullet_loading import (
     import_pybullet,
     mesh_problems,
     pybullet_errors,
+    robot_indices,
 )
 from gaitlab.backends.pybullet_state import (
     JointReadings,
@@ -57,6 +58,7 @@ from gaitlab.backends.pybullet_state import (
     invert,
     joint_arrays,
     joint_readings,
+    points_to_world,
     turned_less_than,
 )
 from gaitlab.core.jit import ensure_entry
@@ -114,9 +116,6 @@ _ANY_LINK = -2  # getContactPoints' linkIndexA and linkIndexB: contacts of every
 _CONTACT_LINK_A = 3  # index of linkIndexA in a getContactPoints() tuple
 _CONTACT_POSITION_ON_A = 5  # index of positionOnA in a getContactPoints() tuple
 _CONTACT_NORMAL_FORCE = 9  # index of normalForce in a getContactPoints() tuple
-_JOINT_NAME = 1  # index of jointName in a getJointInfo() tuple
-_JOINT_TYPE = 2  # index of jointType in a getJointInfo() tuple
-_LINK_NAME = 12  # index of linkName in a getJointInfo() tuple
 _INERTIAL_POSITION = 3  # index of the local inertial position in a getDynamicsInfo() tuple
 _INERTIAL_ORIENTATION = 4  # index of the local inertial orientation in a getDynamicsInfo() tuple
 
@@ -283,30 +282,11 @@ class PyBulletBackend(Backend):
             self.load_messages += tuple(printed)
         robot = self._robot
 
-        base_name = pb.getBodyInfo(robot, physicsClientId=cid)[0].decode()
-        if base_name != model.body_link:
-            raise BackendError(
-                f"{model.urdf_path}: PyBullet's base link is '{base_name}', the robot model's "
-                f"body is '{model.body_link}'"
-            )
-        joints: dict[str, int] = {}
-        links: dict[str, int] = {base_name: -1}
-        movable: list[int] = []
-        for index in range(pb.getNumJoints(robot, physicsClientId=cid)):
-            info = pb.getJointInfo(robot, index, physicsClientId=cid)
-            joints[info[_JOINT_NAME].decode()] = index
-            links[info[_LINK_NAME].decode()] = index
-            if info[_JOINT_TYPE] != pb.JOINT_FIXED:
-                movable.append(index)
-        names = [name for leg in model.joint_names for name in leg]
-        missing = [name for name in names if name not in joints]
-        if missing:
-            raise BackendError(f"{model.urdf_path}: PyBullet finds no joint(s) {missing}")
-        missing = [name for name in model.foot_links if name not in links]
-        if missing:
-            raise BackendError(f"{model.urdf_path}: PyBullet finds no foot link(s) {missing}")
-        self._joint_indices = [joints[name] for name in names]
-        self._foot_of_link = {links[name]: leg for leg, name in enumerate(model.foot_links)}
+        indices = robot_indices(pb, cid, robot, model)
+        self._joint_indices = indices.joints
+        self._foot_of_link = indices.foot_of_link
+        links = indices.links
+        movable = indices.movable
         self._foot_reach = np.asarray(model.foot_radius) + FOOT_CONTACT_MARGIN
 
         # Movable joints outside the legs would otherwise be held by PyBullet's default
@@ -339,15 +319,16 @@ class PyBulletBackend(Backend):
         # the motor command, 0.4 to 1 us of each query, measured in the loop), in the order of
         # PyBullet's keyword lists.
         bind = functools.partial
+        count = len(self._joint_indices)
         self._set_motors = bind(
             pb.setJointMotorControlArray, robot, self._joint_indices, pb.POSITION_CONTROL
         )
         """Called with the 12 target positions and :attr:`_motor_settings`."""
         self._motor_settings = (
-            [0.0] * len(names),  # target velocities: PyBullet's default, 0
+            [0.0] * count,  # target velocities: PyBullet's default, 0
             self.effort_limits.ravel().tolist(),  # forces
-            [self.position_gain] * len(names),  # position gains
-            [self.velocity_gain] * len(names),  # velocity gains
+            [self.position_gain] * count,  # position gains
+            [self.velocity_gain] * count,  # velocity gains
             cid,
         )
         self._step_simulation = bind(pb.stepSimulation, cid)
@@ -486,20 +467,6 @@ class PyBulletBackend(Backend):
             raise BackendError(f"ground_friction: must be a finite number >= 0, got {mu}")
         return mu
 
-    def _feet_in_world(
-        self, q: np.ndarray, position: np.ndarray, wxyz: tuple[float, float, float, float]
-    ) -> np.ndarray:
-        """(4, 3) foot centres in the world frame [m], from the model's forward kinematics."""
-        w, x, y, z = wxyz
-        rotation = np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
-        return position + self.model.forward_kinematics(q) @ rotation.T
-
     def _read_state(self) -> RobotState:
         """The state now: three or four PyBullet queries (every one in this tick: a reading is
         never deferred to a later state of the world), converted as little as the tick needs
@@ -554,7 +521,7 @@ class PyBulletBackend(Backend):
         if elsewhere:  # rare on most robots: only then are the feet located
             q = joint_arrays(joints)[0]
             base = body_origin_pose(com_pose, self._com_to_link)
-            feet = self._feet_in_world(q, np.array(base[0:3]), base[3:7])
+            feet = points_to_world(self.model.forward_kinematics(q), base[0:3], base[3:7])
             for point in elsewhere:
                 distance = np.linalg.norm(feet - np.asarray(point), axis=1)
                 leg = int(np.argmin(distance))

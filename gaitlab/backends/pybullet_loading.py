@@ -23,18 +23,28 @@ import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gaitlab.backends.base import BackendError
 
+if TYPE_CHECKING:
+    from gaitlab.robot.model import RobotModel
+
 __all__ = [
     "MESH_FORMATS",
+    "RobotIndices",
     "console_captured",
     "import_pybullet",
     "mesh_problems",
     "pybullet_errors",
+    "robot_indices",
 ]
+
+_JOINT_NAME = 1  # index of jointName in a getJointInfo() tuple
+_JOINT_TYPE = 2  # index of jointType in a getJointInfo() tuple
+_LINK_NAME = 12  # index of linkName in a getJointInfo() tuple
 
 MESH_FORMATS = (".dae", ".stl", ".obj", ".cdf")
 """Mesh file extensions PyBullet's URDF importer reads (case-insensitive)."""
@@ -132,3 +142,51 @@ def import_pybullet() -> tuple[Any, Any, Any]:
             "install it with: pip install pybullet"
         ) from exc
     return pybullet, pybullet_data, BulletClient
+
+
+@dataclass(frozen=True)
+class RobotIndices:
+    """PyBullet's indices of a loaded robot's parts, by the robot model's names."""
+
+    joints: list[int]
+    """The 12 leg joints in gaitlab's order (legs RF, LF, RH, LH; abduction, hip, knee)."""
+    foot_of_link: dict[int, int]
+    """Leg of each foot link."""
+    links: dict[str, int]
+    """Every link by name (the base is -1)."""
+    movable: list[int]
+    """Every joint that is not fixed."""
+
+
+def robot_indices(pb: Any, cid: int, robot: int, model: RobotModel) -> RobotIndices:
+    """Find the model's joints and feet in the robot PyBullet loaded.
+
+    Raises:
+        BackendError: PyBullet's base link is not the model's body, or a leg joint or foot link
+            of the model is missing (the message names them).
+    """
+    base_name = pb.getBodyInfo(robot, physicsClientId=cid)[0].decode()
+    if base_name != model.body_link:
+        raise BackendError(
+            f"{model.urdf_path}: PyBullet's base link is '{base_name}', the robot model's "
+            f"body is '{model.body_link}'"
+        )
+    joints: dict[str, int] = {}
+    links: dict[str, int] = {base_name: -1}
+    movable: list[int] = []
+    for index in range(pb.getNumJoints(robot, physicsClientId=cid)):
+        info = pb.getJointInfo(robot, index, physicsClientId=cid)
+        joints[info[_JOINT_NAME].decode()] = index
+        links[info[_LINK_NAME].decode()] = index
+        if info[_JOINT_TYPE] != pb.JOINT_FIXED:
+            movable.append(index)
+    names = [name for leg in model.joint_names for name in leg]
+    missing = [name for name in names if name not in joints]
+    if missing:
+        raise BackendError(f"{model.urdf_path}: PyBullet finds no joint(s) {missing}")
+    missing = [name for name in model.foot_links if name not in links]
+    if missing:
+        raise BackendError(f"{model.urdf_path}: PyBullet finds no foot link(s) {missing}")
+    joint_indices = [joints[name] for name in names]
+    foot_of_link = {links[name]: leg for leg, name in enumerate(model.foot_links)}
+    return RobotIndices(joint_indices, foot_of_link, links, movable)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -45,6 +46,7 @@ __all__ = [
     "JointReadings",
     "joint_arrays",
     "joint_readings",
+    "points_to_world",
     "turned_less_than",
 ]
 
@@ -120,6 +122,22 @@ def body_origin_pose(
         w * by - x * bz + y * bw + z * bx,
         w * bz + x * by - y * bx + z * bw,
     )
+
+
+def points_to_world(
+    points: np.ndarray, position: Sequence[float], wxyz: Sequence[float]
+) -> np.ndarray:
+    """Points (..., 3) of the body frame in the world frame [m], for the body at ``position``
+    [m] with orientation ``wxyz`` (w, x, y, z)."""
+    w, x, y, z = wxyz
+    rotation = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return np.asarray(position, dtype=float) + points @ rotation.T
 
 
 def body_origin_state(
