@@ -39,6 +39,12 @@ from gaitlab.robot.model import RobotModel
 
 __all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams", "preview_cycle"]
 
+_PHASE = (slice(None), slice(None), kernels.OUT_PHASE)
+_FEET = (slice(None), slice(None), slice(kernels.OUT_FEET, kernels.OUT_FEET + 3))
+_Q = (slice(None), slice(None), slice(kernels.OUT_Q, kernels.OUT_Q + 3))
+_WITHIN = (slice(None), slice(None), 0)
+_REACHABLE = (slice(None), slice(None), 1)
+
 DEFAULT_CONTROL_RATE = 300.0
 """Control rate of the paper's simulations [Hz]."""
 
@@ -157,6 +163,8 @@ class GaitGenerator:
         self._amplitude_column = np.ones(self.num_robots)
         self._correction: FootCorrection | None = None
         self._no_correction = np.zeros((self.num_robots, kernels.CORR_COLUMNS))
+        self._out_shape = (self.num_robots, NUM_LEGS, kernels.OUT_COLUMNS)
+        self._flags_shape = (self.num_robots, NUM_LEGS, 2)
         self._correction_table = self._no_correction
         ik = model.ik
         self._fused_ik = isinstance(ik, ClosedFormLegIK)
@@ -327,9 +335,8 @@ class GaitGenerator:
         the step needs, 0: none), then mapping, feedback correction and IK."""
         coeffs = self._coeffs
         correction = self._correction
-        n = self.num_robots
-        out = np.empty((n, NUM_LEGS, kernels.OUT_COLUMNS))
-        flags = np.empty((n, NUM_LEGS, 2), dtype=bool)
+        out = np.empty(self._out_shape)
+        flags = np.empty(self._flags_shape, dtype=bool)
         used = kernels.tick(
             self._network.advance_state(),
             coeffs.cpg.table,
@@ -348,11 +355,12 @@ class GaitGenerator:
         )
         if used:
             self._network.last_substeps = used
-        phase = out[..., kernels.OUT_PHASE]
-        feet = out[..., kernels.OUT_FEET : kernels.OUT_FEET + 3]
+        # Views by precomputed index tuples (an Ellipsis costs more to parse, per tick).
+        phase = out[_PHASE]
+        feet = out[_FEET]
         if self._fused_ik:
-            q = out[..., kernels.OUT_Q : kernels.OUT_Q + 3]
-            within, reachable = flags[..., 0], flags[..., 1]
+            q = out[_Q]
+            within, reachable = flags[_WITHIN], flags[_REACHABLE]
         else:
             ik = self.model.ik.solve(feet, q_seed=self._q)
             q, within, reachable = ik.q, ik.within_limits, ik.reachable
