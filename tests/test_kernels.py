@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaitlab.core import ik_kernels, jit, kernels
+from gaitlab.core import cpg_kernels, ik_kernels, jit, kernels
 from gaitlab.core.cpg import HopfNetwork
 from gaitlab.core.feedback import FootCorrection
 from gaitlab.core.params import GaitParams
@@ -107,10 +107,10 @@ def test_the_compiled_kernels_are_the_ones_in_use(a1):
     assert status.compiled, status.reason
     gen = GaitGenerator(a1, GaitParams())
     gen.step()
-    for dispatcher in (kernels.generator_tick, ik_kernels.ik_solve, kernels.cpg_step):
+    for dispatcher in (kernels.generator_tick, ik_kernels.ik_solve, cpg_kernels.cpg_step):
         assert len(dispatcher.signatures) == 1  # compiled once, for its one signature
     with pytest.raises(TypeError):
-        kernels.cpg_substeps(np.zeros((1, 4), dtype=np.complex64), gen.prepared.cpg.table, DT)
+        cpg_kernels.cpg_substeps(np.zeros((1, 4), dtype=np.complex64), gen.prepared.cpg.table, DT)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -120,7 +120,7 @@ def test_a_batch_gives_exactly_its_robots_run_one_by_one(a1, seed, correct):
     each robot's phases, feet, joint angles and flags are those of that robot alone."""
     count = max(300, kernels.PARALLEL_MIN_ROBOTS + 1)
     inputs = kernel_inputs(a1, count, seed)
-    substeps = int(kernels.cpg_substeps(inputs["z"], inputs["cpg"], DT))
+    substeps = int(cpg_kernels.cpg_substeps(inputs["z"], inputs["cpg"], DT))
     assert substeps > 1  # random states: the radial bound asks for several substeps
     z_batch, out_batch, flags_batch = run_tick(inputs, slice(None), substeps, correct=correct)
     for robot in range(0, count, 7):

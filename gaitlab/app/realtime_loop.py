@@ -3,7 +3,7 @@ deadlines, at a raised priority; a tick that ends after its deadline is an overr
 reported, never hidden.
 
 A mixin of :class:`gaitlab.app.runner.Runner` (like the web app's tabs): the runner owns the
-tick (``_tick_once``) and the state named in the class body; this module only drives it.
+tick (``_tick_once``) and its state; this module only drives it.
 """
 
 from __future__ import annotations
@@ -12,14 +12,16 @@ import logging
 import sys
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gaitlab.app.snapshot import with_error
-from gaitlab.backends.base import Backend
 from gaitlab.errors import GaitlabError
 from gaitlab.realtime import raise_thread_priority
+
+if TYPE_CHECKING:
+    from gaitlab.app.runner import Runner
 
 __all__ = ["RealTimeLoop"]
 
@@ -38,19 +40,7 @@ GIL_SWITCH_INTERVAL = 2e-4
 class RealTimeLoop:
     """:meth:`start`, :meth:`stop` and :attr:`running` of the runner's real-time thread."""
 
-    backend: Backend
-    _thread: threading.Thread | None
-    _stop: threading.Event
-    _speed: float
-    _record: tuple[Any, ...] | None
-    _overruns: int
-    _rate: float
-    _jitter_p99: float
-
-    def _tick_once(self) -> None:  # the runner's
-        raise NotImplementedError
-
-    def start(self) -> None:
+    def start(self: Runner) -> None:
         """Run the loop in a background thread, locked to the wall clock."""
         if self._thread is not None:
             raise GaitlabError("runner already started")
@@ -63,7 +53,7 @@ class RealTimeLoop:
         )
         self._thread.start()
 
-    def stop(self, timeout: float = 2.0) -> None:
+    def stop(self: Runner, timeout: float = 2.0) -> None:
         """Stop the real-time loop (idempotent)."""
         self._stop.set()
         if self._thread is not None:
@@ -71,10 +61,10 @@ class RealTimeLoop:
             self._thread = None
 
     @property
-    def running(self) -> bool:
+    def running(self: Runner) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def _raise_priority(self) -> None:
+    def _raise_priority(self: Runner) -> None:
         """Best effort: give the control thread a higher CPU priority than the rest (a browser
         rendering on the same machine, the UI threads): SCHED_FIFO at a low real-time priority
         where allowed (root or CAP_SYS_NICE; ``GAITLAB_RT=0`` turns it off), else a lower
@@ -83,7 +73,7 @@ class RealTimeLoop:
         if raise_thread_priority(CONTROL_RT_PRIORITY, CONTROL_NICENESS) == "none":
             log.debug("control thread priority unchanged (no permission)")
 
-    def _realtime_loop(self) -> None:
+    def _realtime_loop(self: Runner) -> None:
         self._raise_priority()
         clock = time.monotonic
         next_deadline = clock() + self.backend.dt / self._speed

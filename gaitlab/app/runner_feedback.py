@@ -6,27 +6,26 @@ and hands its foot correction to the generator; with every gain 0 the loop is th
 loop, bit for bit. Gains are refused for a backend that measures no orientation.
 
 A mixin of :class:`gaitlab.app.runner.Runner` (like the web app's tabs): the runner calls these
-methods from its tick, reset and parameter changes; the state they keep is named in the class
-body.
+methods from its tick, reset and parameter changes, and owns the state they keep.
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gaitlab.backends.base import Backend, RobotState
 from gaitlab.core.feedback import (
     Attitude,
-    BalanceFeedback,
-    FeedbackOutput,
     FootCorrection,
     commanded_yaw_rate,
 )
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import ParameterError
-from gaitlab.robot.generator import GaitGenerator
+
+if TYPE_CHECKING:
+    from gaitlab.app.runner import Runner
 
 __all__ = ["RunnerFeedback"]
 
@@ -34,18 +33,7 @@ __all__ = ["RunnerFeedback"]
 class RunnerFeedback:
     """The feedback part of the runner's tick."""
 
-    generator: GaitGenerator
-    backend: Backend
-    _balance: BalanceFeedback
-    _feedback: FeedbackOutput | None
-    _feedback_on: bool
-    _params: GaitParams
-    _amplitude: float
-
-    def _last_state(self) -> RobotState | None:  # the runner's
-        raise NotImplementedError
-
-    def _check_feedback(self, params: GaitParams) -> None:
+    def _check_feedback(self: Runner, params: GaitParams) -> None:
         """Refuse feedback gains when the backend measures no body orientation."""
         if not (params.posture_feedback or params.heading_feedback):
             return
@@ -62,14 +50,14 @@ class RunnerFeedback:
                 "set the feedback gains to 0"
             )
 
-    def _restart_feedback(self) -> None:
+    def _restart_feedback(self: Runner) -> None:
         """Feedback from scratch (reset, arm): gains ramp up again, heading reference unset."""
         self._balance.reset()
         self._feedback = None
         self.generator.set_correction(None)
         self._feedback_params_changed()
 
-    def _feedback_params_changed(self) -> None:
+    def _feedback_params_changed(self: Runner) -> None:
         prepared = self.generator.prepared
         params = prepared.params[0]
         self._params = params  # for the snapshots: the generator's parameters change only here
@@ -82,7 +70,7 @@ class RunnerFeedback:
             trajectory.stride_vectors[0], trajectory.p_idle[0], self._stance_time
         )
 
-    def _update_feedback(self) -> None:
+    def _update_feedback(self: Runner) -> None:
         """Feed the newest measurement to the feedback; hand its correction to the generator."""
         state = self._last_state()
         if state is None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +22,14 @@ from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
 from gaitlab.errors import GaitlabError
 from gaitlab.robot.model import RobotModel
 
-__all__ = ["Backend", "BackendError", "BackendStatus", "RobotState", "quat_to_rpy"]
+__all__ = [
+    "Backend",
+    "BackendError",
+    "BackendStatus",
+    "RobotState",
+    "quat_to_rpy",
+    "rotation_matrix",
+]
 
 
 class BackendError(GaitlabError):
@@ -35,6 +43,18 @@ def quat_to_rpy(wxyz: np.ndarray) -> np.ndarray:
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
+
+
+def rotation_matrix(wxyz: Sequence[float]) -> np.ndarray:
+    """(3, 3) rotation matrix of the unit quaternion w, x, y, z."""
+    w, x, y, z = wxyz
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _vec(n: int) -> np.ndarray:

@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gaitlab.backends.base import RobotState
+from gaitlab.backends.base import RobotState, rotation_matrix
 from gaitlab.core.leg_chains import LegChains
 from gaitlab.core.leg_velocity import foot_point_velocities
 from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
@@ -129,15 +129,7 @@ def points_to_world(
 ) -> np.ndarray:
     """Points (..., 3) of the body frame in the world frame [m], for the body at ``position``
     [m] with orientation ``wxyz`` (w, x, y, z)."""
-    w, x, y, z = wxyz
-    rotation = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    return np.asarray(position, dtype=float) + points @ rotation.T
+    return np.asarray(position, dtype=float) + points @ rotation_matrix(wxyz).T
 
 
 def body_origin_state(

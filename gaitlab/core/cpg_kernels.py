@@ -52,8 +52,6 @@ coefficients, 48 rows of 64 doubles, stay in the first-level cache."""
 _LEGS = 4
 _STATE = 2 * _LEGS  # x0, y0, x1, y1, x2, y2, x3, y3
 
-RK4_WORK_ROWS = 24 + 4 * _STATE
-"""Rows of :func:`rk4_block`'s scratch block (CPG_COLUMNS coefficients, then 4 x 8 state)."""
 
 # -- the CPG table: one row per robot -------------------------------------------------------
 CPG_LIN_RE = 0  # α μ [1/s]
@@ -69,7 +67,9 @@ CPG_ETA_U_IM = 12  # 4 columns: Im η exp(j φ_i)
 CPG_U_CONJ_RE = 16  # 4 columns: Re exp(-j φ_i)
 CPG_U_CONJ_IM = 20  # 4 columns: Im exp(-j φ_i)
 CPG_COLUMNS = 24
-assert RK4_WORK_ROWS == CPG_COLUMNS + 4 * _STATE
+
+RK4_WORK_ROWS = CPG_COLUMNS + 4 * _STATE
+"""Rows of :func:`rk4_block`'s scratch block (the coefficients, then 4 x 8 state)."""
 
 
 @kernel(inline=True)

@@ -6,7 +6,8 @@ N = 1), and the loop over robots is parallel for large batches. The mathematics 
 (eqs. 6-16) and :class:`gaitlab.core.kinematics.ClosedFormLegIK` (derivation there); those
 modules validate parameters and pack them into the flat per-robot tables read here:
 
-* the CPG table, (N, :data:`CPG_COLUMNS`), built by ``CPGCoefficients.from_params``;
+* the CPG table, (N, :data:`~gaitlab.core.cpg_kernels.CPG_COLUMNS`), built by
+  ``CPGCoefficients.from_params``;
 * the mapping table, (N, :data:`MAP_COLUMNS`): stride vectors, stride height, P_idle, built by
   ``FootTrajectory.from_params``;
 * the IK geometry, (4, ``IK_COLUMNS``), built once per robot model by ``ClosedFormLegIK``
@@ -44,10 +45,7 @@ import numpy as np
 from gaitlab.core import fastmath
 from gaitlab.core.cpg_kernels import (
     BLOCK_ROBOTS,
-    CPG_COLUMNS,
     RK4_WORK_ROWS,
-    cpg_step,
-    cpg_substeps,
     rk4_block,
     substeps_for,
 )
@@ -55,11 +53,8 @@ from gaitlab.core.ik_kernels import REACH_TOLERANCE, ik_robot
 from gaitlab.core.jit import ensure_entry, kernel, prange, register_entry
 
 __all__ = [
-    "CPG_COLUMNS",
     "MAP_COLUMNS",
     "PARALLEL_MIN_ROBOTS",
-    "cpg_step",
-    "cpg_substeps",
     "generator_tick",
     "map_feet",
     "tick",

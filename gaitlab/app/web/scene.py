@@ -19,6 +19,7 @@ from viser import transforms
 from viser.extras import ViserUrdf
 
 from gaitlab.app.runner import RunnerSnapshot
+from gaitlab.backends.base import rotation_matrix
 from gaitlab.errors import RobotModelError
 from gaitlab.robot.generator import CyclePreview
 from gaitlab.robot.model import RobotModel
@@ -212,7 +213,7 @@ class RobotScene:
         if snap.sample is not None:
             self._targets.points = snap.sample.feet[0].astype(np.float32)
         # Measured feet in the world, for the trails.
-        rotation = _rotation(orientation)
+        rotation = rotation_matrix(orientation)
         feet = position + self.model.forward_kinematics(state.q) @ rotation.T
         self._trail.append(feet)
         if len(self._trail) >= 2:
@@ -231,17 +232,6 @@ class RobotScene:
                 path = np.array(self._path_points)
                 self._path.points = np.stack([path[:-1], path[1:]], axis=1).astype(np.float32)
                 self._path.colors = np.full((len(path) - 1, 2, 3), 40, dtype=np.uint8)
-
-
-def _rotation(wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = wxyz
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
