@@ -26,7 +26,7 @@ from gaitlab.tune.episode import FRICTION_SPREAD, BackendCache, EpisodeJob, epis
 from gaitlab.tune.executors import InlineExecutor
 from gaitlab.tune.objectives import ObjectiveUnavailable
 from gaitlab.tune.progress import Progress
-from gaitlab.tune.study import TuneConfig, run_study
+from gaitlab.tune.study import TuneConfig, counted, run_study
 
 optuna = pytest.importorskip("optuna")
 TrialState = optuna.trial.TrialState
@@ -249,6 +249,30 @@ def test_ctrl_c_leaves_a_consistent_study_and_the_best_so_far(a1, trot, tmp_path
         resumed = run_study(config, tmp_path, executor)
     numbers = [t.number for t in resumed.study.get_trials()]
     assert numbers == list(range(7)) and not resumed.interrupted
+
+
+def test_ctrl_c_just_after_a_trial_is_told_keeps_that_trial_whole(a1, trot, tmp_path, monkeypatch):
+    """Ctrl-C between optuna's tell and the run's own bookkeeping (a CI run hit this)."""
+    real_tell = optuna.study.Study.tell
+
+    def tell_then_interrupt(self, trial, *args, **kwargs):
+        frozen = real_tell(self, trial, *args, **kwargs)
+        if frozen.number == 2:
+            raise KeyboardInterrupt
+        return frozen
+
+    monkeypatch.setattr(optuna.study.Study, "tell", tell_then_interrupt)
+    config = config_for(a1, trot, trials=6)
+    with TwoAtOnce() as executor:
+        result = run_study(config, tmp_path, executor)
+    assert result.interrupted
+    trials = result.study.get_trials()
+    assert len(trials) == 4 and all(t.state != TrialState.RUNNING for t in trials)
+    assert "gaitlab_interrupted" not in trials[2].user_attrs  # its result is whole
+    assert trials[2].user_attrs["gaitlab_outcome"] and counted(trials[2])
+    assert trials[3].state == TrialState.FAIL
+    assert trials[3].user_attrs["gaitlab_interrupted"]
+    assert len(read_rows(tmp_path / "trials.csv")) == 4
 
 
 def test_several_objectives_give_a_pareto_front_and_a_best_on_it(a1, trot, tmp_path):

@@ -410,8 +410,6 @@ def run_study(
     interrupted = False
     new_trials = 0
     loop_start = time.perf_counter()
-    asked: list[Any] = []
-    told: set[int] = set()
     best_number: int | None = None
     try:
         baseline_doc = study.user_attrs.get(BASELINE_ATTR)
@@ -433,7 +431,8 @@ def run_study(
             if stopping():
                 raise _StopRequested
             n = min(executor.workers, config.trials - done)
-            asked, told = [], set()
+            asked: list[Any] = []
+            told: set[int] = set()
             for _ in range(n):
                 asked.append(study.ask(distributions))
             batch = [config.space.apply(config.start.params, t.params) for t in asked]
@@ -469,11 +468,10 @@ def run_study(
     finally:
         loop_seconds = time.perf_counter() - loop_start
         with _sigint_ignored():
-            for trial in asked:
-                if trial.number not in told:
-                    trial.set_user_attr(INTERRUPTED_ATTR, True)
-                    study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
-            _fail_abandoned(study, storage)  # one asked just as Ctrl-C came
+            # Every trial still running was cut short: asked but not told, or asked just as
+            # Ctrl-C came. One told just before Ctrl-C (not yet in ``told``) is finished and
+            # its result is whole: it stays as it is.
+            _fail_abandoned(study, storage)
             best = pick_best(study, config.objectives)
             write_files(best)
             baseline_doc = study.user_attrs.get(BASELINE_ATTR)
