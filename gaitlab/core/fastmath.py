@@ -4,13 +4,17 @@ Why. glibc's functions are calls numba can neither inline nor vectorise, and the
 tick makes many: sixteen tanh per robot and RK4 substep in the CPG, an atan2 per leg for the
 phase. On a batch of robots with random phases the CPG's old tanh (expm1 behind a saturation
 test) cost about 200 ns per robot and substep, most of it in mispredicted jumps, against 27 ns
-for the rest of the substep. Measured in the kernel (``gaitlab bench``), only where it helps:
+for the rest of the substep. These two have no jumps, no calls and no table lookups, so that a
+loop of them over a block of robots (:mod:`gaitlab.core.block`) vectorises: four robots per
+AVX2 instruction. Measured in the kernels, only where it helps:
 
-* :func:`tanh` for the CPG's stance/swing switch (the CPG substep went from 285 to about 130 ns
-  per robot, with the block layout of :mod:`gaitlab.core.cpg_kernels`);
-* :func:`atan2` for the phases (about 8 ns less per call than glibc's, 20 against 28 ns on
-  random angles). The IK keeps glibc's atan2 and acos: on its well-conditioned arguments they
-  were as fast as these (measured, no gain), and acos written as atan2 was slower.
+* :func:`tanh` for the CPG's stance/swing switch: with it the CPG's derivative vectorises
+  (90 ns per robot one at a time, 27 ns vectorised; the CPG step of a 4096-robot batch is
+  about 40 % faster than with the earlier tanh, which read 2^(-j/8) from a table and kept the
+  loop scalar);
+* :func:`atan2` for the phases. The IK keeps glibc's atan2 and acos: a block version of the
+  IK with these did not vectorise (LLVM gave no reason; not found in this session) and was
+  slower than glibc's scalar one, so it was not kept.
 
 atan2 is Cephes' method (S. L. Moshier, public domain): the argument is reduced to
 ``t = min(|x|, |y|) / max(|x|, |y|)`` in [0, 1]; above 0.66, ``atan(t) = pi/4 + atan((t - 1) /
@@ -21,7 +25,7 @@ double nearest and the rest), which keeps the error near the axes at an ulp.
 
 Accuracy (``tests/test_fastmath.py``): atan2 is within 2 ulp of ``math.atan2`` over a million
 random arguments of every scale and quadrant, and equals it at the edges (signed zeros, axes,
-infinities, NaN, which go to libm). tanh is within 4e-16 of ``math.tanh`` (absolute: see its
+infinities, NaN: see the function). tanh is within 4e-16 of ``math.tanh`` (absolute: see its
 docstring). numba compiles without fast-math (no contraction into fused multiply-adds), so the
 compiled code and the plain-Python fallback give the same bits.
 """
@@ -29,8 +33,6 @@ compiled code and the plain-Python fallback give the same bits.
 from __future__ import annotations
 
 import math
-
-import numpy as np
 
 from gaitlab.core.jit import kernel
 
@@ -54,25 +56,30 @@ _PI_2_LOW = 6.123233995736766e-17
 _PI_4 = 0.7853981633974483
 _PI_4_LOW = 3.061616997868383e-17
 _REDUCE_ABOVE = 0.66
-_LARGEST = 1.7976931348623157e308
+_INF = math.inf
 
 
 @kernel(inline=True)
 def atan2(y, x):  # pragma: no cover - compiled (tested through the fallback and compiled)
-    """The angle of (x, y) in [-pi, pi], as ``math.atan2(y, x)`` to 2 ulp."""
+    """The angle of (x, y) in [-pi, pi], as ``math.atan2(y, x)`` to 2 ulp (equal at the edges).
+
+    No jumps and no calls, so that a loop of them vectorises. The edges come out of the same
+    arithmetic: both zero divides 0 by 1 (the angle 0 or pi, from the sign bit of x); both
+    infinite is taken as (1, 1) (the diagonal); a NaN argument returns x + y (NaN).
+    """
     ax = abs(x)
     ay = abs(y)
-    # Zeros (the signed-zero rules), infinities and NaN (comparisons false): libm's answer.
-    if not (ax <= _LARGEST and ay <= _LARGEST) or (ax == 0.0 and ay == 0.0):
-        return math.atan2(y, x)
-    # Written as selects (no data-dependent jumps): the octant of random angles would
-    # mispredict about two branches per call.
+    both_inf = (ax == _INF) & (ay == _INF)
+    ax = 1.0 if both_inf else ax
+    ay = 1.0 if both_inf else ay
     steep = ay > ax
     big = max(ax, ay)
     small = min(ax, ay)
     reduce = small > _REDUCE_ABOVE * big
     # u = t or (t - 1) / (t + 1) with t = small / big: one division either way.
-    u = (small - big if reduce else small) / (small + big if reduce else big)
+    num = small - big if reduce else small
+    den = small + big if reduce else big
+    u = num / (den if den > 0.0 else 1.0)
     u2 = u * u
     p = (((_P0 * u2 + _P1) * u2 + _P2) * u2 + _P3) * u2 + _P4
     q = ((((u2 + _Q0) * u2 + _Q1) * u2 + _Q2) * u2 + _Q3) * u2 + _Q4
@@ -80,26 +87,23 @@ def atan2(y, x):  # pragma: no cover - compiled (tested through the fallback and
     # atan(t) = hi + lo: hi is 0 or pi/4 (the double nearest), lo the rest, below 0.2.
     hi = _PI_4 if reduce else 0.0
     lo = ((_PI_4_LOW if reduce else 0.0) + tail) + u
-    # From the y axis (steep): pi/2 - atan(t); in the left half plane: pi - that.
+    # From the y axis (steep): pi/2 - atan(t); in the left half plane (x's sign bit, so that
+    # atan2(0, -0) is pi): pi - that.
     hi = _PI_2 - hi if steep else hi
     lo = _PI_2_LOW - lo if steep else lo
-    left = x < 0.0
+    left = math.copysign(1.0, x) < 0.0
     hi = _PI - hi if left else hi
     lo = _PI_LOW - lo if left else lo
-    return math.copysign(hi + lo, y)
+    angle = math.copysign(hi + lo, y)
+    return angle if (x == x) & (y == y) else x + y
 
 
 TANH_SATURATES = 19.1
 """tanh(v) rounds to 1.0 for v >= 19.06: :func:`tanh` clamps its argument here."""
 
-_STEPS = 8  # exp(-t) = 2^(-j / 8) exp(-r), |r| <= ln(2) / 16
-_LN2_HI = 6.93145751953125e-01 / _STEPS  # ln(2) / 8 in two parts; j * _LN2_HI is exact
-_LN2_LO = 1.42860682030941723212e-06 / _STEPS
-_INV_LN2 = _STEPS / math.log(2.0)
-_POW2_NEG = np.array(
-    [2.0 ** (-j / _STEPS) for j in range(round(2.0 * TANH_SATURATES * _INV_LN2) + 2)]
-)
-"""2^(-j / 8) for the exponents of exp(-t), t in [0, 2 TANH_SATURATES]."""
+_LN2_HI = 6.93145751953125e-01  # ln(2) in two parts; j * _LN2_HI is exact for j < 2^11
+_LN2_LO = 1.42860682030941723212e-06
+_INV_LN2 = 1.0 / math.log(2.0)
 _C2 = 1.0 / 2.0
 _C3 = 1.0 / 6.0
 _C4 = 1.0 / 24.0
@@ -107,27 +111,45 @@ _C5 = 1.0 / 120.0
 _C6 = 1.0 / 720.0
 _C7 = 1.0 / 5040.0
 _C8 = 1.0 / 40320.0
+_C9 = 1.0 / 362880.0
+_C10 = 1.0 / 3628800.0
+_C11 = 1.0 / 39916800.0
+_C12 = 1.0 / 479001600.0
+_C13 = 1.0 / 6227020800.0
 
 
 @kernel(inline=True)
 def tanh(v):  # pragma: no cover - compiled (tested through the fallback and compiled)
-    """tanh(v) to an absolute error of 4e-16, without a branch or a libm call.
+    """tanh(v) to an absolute error of 4e-16, without a jump, a call or a table (vectorises).
 
     For the CPG's switch between stance and swing speed (eq. 3): tanh(a y / 2) is added to a
     rate of order one there, so the absolute error is the one that matters; relative to a tiny
     tanh(v) (|v| < 1e-3) the error is larger than libm's. ``(1 - w) / (1 + w)`` with
     ``w = exp(-2 |v|)``, |v| clamped at :data:`TANH_SATURATES` (where it rounds to 1 exactly);
-    exp(-t) = 2^(-j/8) exp(-r) with |r| <= ln(2) / 16, the power from a table and exp(-r) its
-    Taylor polynomial of degree 8 (remainder below 2e-18), evaluated in two halves (Estrin)
-    to shorten the chain of dependent operations. NaN gives NaN.
+    exp(-t) = 2^-j exp(r) with r = j ln 2 - t, |r| <= ln(2) / 2: exp(r) is its Taylor
+    polynomial of degree 13 (remainder below 5e-18), evaluated in parts (Estrin) to shorten
+    the chain of dependent operations, and 2^-j (j <= 56) a product of exact powers of two
+    picked by the bits of j. NaN gives NaN.
     """
     t = 2.0 * min(abs(v), TANH_SATURATES)
-    t = t if t == t else 0.0  # NaN: a valid table index below, and NaN returned
+    t = t if t == t else 0.0  # NaN: finite arithmetic below, and NaN returned
     j = math.floor(t * _INV_LN2 + 0.5)
-    r = (j * _LN2_HI - t) + j * _LN2_LO  # -t + j ln(2) / 8, |r| <= 0.0434
+    r = (j * _LN2_HI - t) + j * _LN2_LO
     r2 = r * r
     r4 = r2 * r2
-    low = (1.0 + r) + r2 * (_C2 + r * _C3)
-    high = (_C4 + r * _C5) + r2 * (_C6 + r * _C7) + r4 * _C8
-    w = _POW2_NEG[int(j)] * (low + r4 * high)
+    r8 = r4 * r4
+    e = ((1.0 + r) + r2 * (_C2 + r * _C3)) + r4 * ((_C4 + r * _C5) + r2 * (_C6 + r * _C7))
+    e += r8 * (((_C8 + r * _C9) + r2 * (_C10 + r * _C11)) + r4 * (_C12 + r * _C13))
+    # 2^-j: bit by bit, largest first (written out: a loop would not vectorise).
+    scale = 2.0**-32 if j >= 32.0 else 1.0
+    j = j - 32.0 if j >= 32.0 else j
+    scale = scale * 2.0**-16 if j >= 16.0 else scale
+    j = j - 16.0 if j >= 16.0 else j
+    scale = scale * 2.0**-8 if j >= 8.0 else scale
+    j = j - 8.0 if j >= 8.0 else j
+    scale = scale * 2.0**-4 if j >= 4.0 else scale
+    j = j - 4.0 if j >= 4.0 else j
+    scale = scale * 0.25 if j >= 2.0 else scale
+    j = j - 2.0 if j >= 2.0 else j
+    w = (scale * 0.5 if j >= 1.0 else scale) * e
     return math.copysign((1.0 - w) / (1.0 + w), v) if v == v else v

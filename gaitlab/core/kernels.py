@@ -24,16 +24,18 @@ takes a few microseconds. numba compiles plain Python over arrays (no second imp
 to keep in step), caches the machine code on disk, and runs the same functions uncompiled when
 it is not available (:mod:`gaitlab.core.jit`).
 
-Layout: the CPG runs a block of :data:`~gaitlab.core.cpg_kernels.BLOCK_ROBOTS` robots a stage
-at a time (:mod:`gaitlab.core.cpg_kernels`); then each robot's phases, feet and IK. The blocks
-are the unit of the parallel loop.
+Layout: a tick works on blocks of :data:`~gaitlab.core.block.BLOCK_ROBOTS` robots in the
+flat structure-of-arrays layout of :mod:`gaitlab.core.block`: each stage (the CPG's RK4 stages,
+then the phases and feet, then the IK, leg by leg) runs over the whole block before the next,
+and the compiler vectorises those loops over robots. The blocks are the unit of the parallel
+loop.
 
 Accuracy: the formulas follow the numpy derivations, with changes that alter results by
-rounding only: tanh and the phases' atan2 from :mod:`gaitlab.core.fastmath`, the swing's sines
-from the oscillator state (see :func:`_foot`), and two angle differences of the IK taken as one
-atan2 each. Each robot is computed independently of the others, so a batch gives exactly the
-results of its robots run one by one, given the same RK4 substep count (chosen for the whole
-batch, as :meth:`HopfNetwork.step` always did).
+rounding only: tanh, atan2 and acos from :mod:`gaitlab.core.fastmath` (branch-free, so that
+the loops vectorise), the swing's sines from the oscillator state (see :func:`_foot`), and two
+angle differences of the IK taken as one atan2 each. Each robot is computed independently of
+the others, so a batch gives exactly the results of its robots run one by one, given the same
+RK4 substep count (chosen for the whole batch, as :meth:`HopfNetwork.step` always did).
 """
 
 from __future__ import annotations
@@ -43,12 +45,19 @@ import math
 import numpy as np
 
 from gaitlab.core import fastmath
-from gaitlab.core.cpg_kernels import (
+from gaitlab.core.block import (
+    AMPLITUDE,
     BLOCK_ROBOTS,
-    RK4_WORK_ROWS,
-    rk4_block,
-    substeps_for,
+    HEIGHT,
+    LEG_DELTA,
+    LEG_FOOT,
+    LEG_IDLE,
+    LEG_PHASE,
+    LEG_STRIDE,
+    LEVEL,
+    leg_row,
 )
+from gaitlab.core.cpg_kernels import BLOCK_ROWS, STATE, rk4_block, substeps_for
 from gaitlab.core.ik_kernels import REACH_TOLERANCE, ik_robot
 from gaitlab.core.jit import ensure_entry, kernel, prange, register_entry
 
@@ -65,6 +74,7 @@ PARALLEL_MIN_ROBOTS = 256
 save: a robot's tick is about 1 us)."""
 
 _LEGS = 4
+B = BLOCK_ROBOTS
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
@@ -88,9 +98,11 @@ OUT_COLUMNS = 8
 
 
 @kernel(inline=True)
-def _foot(phase, sin2, cos2, n, leg, mapping, amplitude, corr, levels, turns, out, m):  # noqa: PLR0913  # pragma: no cover
-    """Foot target of robot n's leg at ``phase`` (eqs. 6-16 and the feedback correction)
-    into out[m, leg, OUT_FEET:OUT_FEET + 3]; sin2, cos2 are sin 2·phase and cos 2·phase.
+def _foot(phase, sin2, cos2, amplitude, w, at, b, correct):  # noqa: PLR0913  # pragma: no cover
+    """Foot target at ``phase`` (eqs. 6-16 and the feedback correction) of the leg whose block
+    starts at ``at``, robot b of the block ``w``; sin2, cos2 are sin 2·phase and cos 2·phase.
+    ``correct``: apply the block's correction rows (neutral ones where a robot has none: one
+    version of the loop instead of one per combination, which compiled four times longer).
 
     The swing's two sines come from them without a libm call: sin(2 phase) is sin2 itself, and
     with u = 1 - |1 - 2 phase / pi|, sin(2 pi u) = ±sin(4 phase) = ±2 sin2 cos2 (+ for
@@ -107,20 +119,40 @@ def _foot(phase, sin2, cos2, n, leg, mapping, amplitude, corr, levels, turns, ou
     z0 = u - sin_2pi_u / _TWO_PI if swing else 0.0
     x0 *= amplitude
     z0 *= amplitude
-    k = 3 * leg
-    fx = x0 * mapping[n, MAP_STRIDE + k] + mapping[n, MAP_P_IDLE + k]
-    fy = x0 * mapping[n, MAP_STRIDE + k + 1] + mapping[n, MAP_P_IDLE + k + 1]
-    fz = x0 * mapping[n, MAP_STRIDE + k + 2] + mapping[n, MAP_P_IDLE + k + 2]
-    fz += mapping[n, MAP_HEIGHT] * z0
-    if turns:
-        fx += x0 * corr[n, CORR_DELTA + k]
-        fy += x0 * corr[n, CORR_DELTA + k + 1]
-        fz += x0 * corr[n, CORR_DELTA + k + 2]
-    if levels:
-        fz = fx * corr[n, CORR_LEVEL] + fy * corr[n, CORR_LEVEL + 1] + fz * corr[n, CORR_LEVEL + 2]
-    out[m, leg, OUT_FEET] = fx
-    out[m, leg, OUT_FEET + 1] = fy
-    out[m, leg, OUT_FEET + 2] = fz
+    fx = x0 * w[at + LEG_STRIDE * B + b] + w[at + LEG_IDLE * B + b]
+    fy = x0 * w[at + (LEG_STRIDE + 1) * B + b] + w[at + (LEG_IDLE + 1) * B + b]
+    fz = x0 * w[at + (LEG_STRIDE + 2) * B + b] + w[at + (LEG_IDLE + 2) * B + b]
+    fz += w[HEIGHT * B + b] * z0
+    if correct:
+        fx += x0 * w[at + LEG_DELTA * B + b]
+        fy += x0 * w[at + (LEG_DELTA + 1) * B + b]
+        fz += x0 * w[at + (LEG_DELTA + 2) * B + b]
+        level = LEVEL * B + b
+        fz = fx * w[level] + fy * w[level + B] + fz * w[level + 2 * B]
+    w[at + LEG_FOOT * B + b] = fx
+    w[at + (LEG_FOOT + 1) * B + b] = fy
+    w[at + (LEG_FOOT + 2) * B + b] = fz
+
+
+@kernel(inline=True)
+def _load_mapping(w, mapping, corr, first, count, levels, turns):  # pragma: no cover - compiled
+    """The block's rows of the mapping table (N rows, or one for every robot) and, where used,
+    of the correction."""
+    one_row = mapping.shape[0] == 1
+    for b in range(count):
+        n = first + b
+        row = 0 if one_row else n
+        w[HEIGHT * B + b] = mapping[row, MAP_HEIGHT]
+        for leg in range(_LEGS):
+            at = leg_row(leg, 0)
+            for k in range(3):
+                w[at + (LEG_STRIDE + k) * B + b] = mapping[row, MAP_STRIDE + 3 * leg + k]
+                w[at + (LEG_IDLE + k) * B + b] = mapping[row, MAP_P_IDLE + 3 * leg + k]
+                delta = corr[n, CORR_DELTA + 3 * leg + k] if turns else 0.0
+                w[at + (LEG_DELTA + k) * B + b] = delta
+        for k in range(3):  # without a posture correction: the z row of the identity
+            level = corr[n, CORR_LEVEL + k] if levels else (1.0 if k == 2 else 0.0)
+            w[(LEVEL + k) * B + b] = level
 
 
 def _tick(
@@ -147,29 +179,39 @@ def _tick(
     if substeps < 0:
         substeps = substeps_for(z, cpg, dt)
     h = dt / max(substeps, 1)
-    for block in prange((count + BLOCK_ROBOTS - 1) // BLOCK_ROBOTS):
-        first = block * BLOCK_ROBOTS
-        robots = min(BLOCK_ROBOTS, count - first)
-        work = np.empty((RK4_WORK_ROWS, BLOCK_ROBOTS))
+    for block in prange((count + B - 1) // B):
+        first = block * B
+        robots = min(B, count - first)
+        w = np.empty(BLOCK_ROWS * B)
         scratch = np.empty((1, _LEGS, 3))
         q = np.empty((1, _LEGS, 3))
         within = np.empty((1, _LEGS), dtype=np.bool_)
         residual = np.empty((1, _LEGS))
-        if substeps > 0:
-            rk4_block(z, cpg, first, robots, substeps, h, work)
-        for n in range(first, first + robots):
-            amp = amplitude[n]
-            for leg in range(_LEGS):
-                x = z[n, leg].real
-                y = z[n, leg].imag
+        rk4_block(z, cpg, first, robots, substeps, h, w)
+        _load_mapping(w, mapping, corr, first, robots, levels, turns)
+        for b in range(robots):
+            w[AMPLITUDE * B + b] = amplitude[first + b]
+        for leg in range(z.shape[1]):  # a run-time count: not unrolled into four copies
+            at = leg_row(leg, 0)
+            x_row = (STATE + 2 * leg) * B
+            for b in range(robots):
+                x = w[x_row + b]
+                y = w[x_row + B + b]
                 phase = fastmath.atan2(y, x)
-                out[n, leg, OUT_PHASE] = phase
+                w[at + LEG_PHASE * B + b] = phase
                 # sin and cos of twice the phase: 2 x y / r^2, (x^2 - y^2) / r^2.
                 r2 = x * x + y * y
                 inv_r2 = 1.0 / r2 if r2 > 0.0 else 0.0
                 sin2 = 2.0 * x * y * inv_r2
                 cos2 = (x - y) * (x + y) * inv_r2
-                _foot(phase, sin2, cos2, n, leg, mapping, amp, corr, levels, turns, out, n)
+                _foot(phase, sin2, cos2, w[AMPLITUDE * B + b], w, at, b, levels or turns)
+        for b in range(robots):
+            n = first + b
+            for leg in range(_LEGS):
+                at = leg_row(leg, 0)
+                out[n, leg, OUT_PHASE] = w[at + LEG_PHASE * B + b]
+                for k in range(3):
+                    out[n, leg, OUT_FEET + k] = w[at + (LEG_FOOT + k) * B + b]
             if solve_ik:
                 ik_robot(out, OUT_FEET, n, geo, signs, q, within, residual, 0, scratch)
                 for leg in range(_LEGS):
@@ -183,20 +225,26 @@ def _tick(
 
 @kernel()
 def map_feet(phase, mapping, amplitude, feet):  # pragma: no cover - compiled
-    """The mapping function alone: feet (B, 4, 3) [m] for phases (B, 4) [rad] and amplitudes
-    (B,); ``mapping`` has B rows, or one row used for every phase row."""
-    corr = np.zeros((1, CORR_COLUMNS))
-    out = np.empty((1, _LEGS, OUT_COLUMNS))
-    one_row = mapping.shape[0] == 1
-    for b in range(phase.shape[0]):
-        row = 0 if one_row else b
+    """The mapping function alone: feet (N, 4, 3) [m] for phases (N, 4) [rad] and amplitudes
+    (N,); ``mapping`` has N rows, or one row used for every phase row."""
+    w = np.empty(BLOCK_ROWS * B)
+    no_correction = np.empty((0, CORR_COLUMNS))  # not read: no levels, no turns
+    count = phase.shape[0]
+    for first in range(0, count, B):
+        robots = min(B, count - first)
+        _load_mapping(w, mapping, no_correction, first, robots, False, False)
         for leg in range(_LEGS):
-            p = phase[b, leg]
-            sin2 = math.sin(2.0 * p)
-            cos2 = math.cos(2.0 * p)
-            _foot(p, sin2, cos2, row, leg, mapping, amplitude[b], corr, False, False, out, 0)
-            for k in range(3):
-                feet[b, leg, k] = out[0, leg, OUT_FEET + k]
+            at = leg_row(leg, 0)
+            for b in range(robots):
+                p = phase[first + b, leg]
+                sin2 = math.sin(2.0 * p)
+                cos2 = math.cos(2.0 * p)
+                _foot(p, sin2, cos2, amplitude[first + b], w, at, b, False)
+        for b in range(robots):
+            for leg in range(_LEGS):
+                at = leg_row(leg, LEG_FOOT)
+                for k in range(3):
+                    feet[first + b, leg, k] = w[at + k * B + b]
 
 
 generator_tick = kernel()(_tick)
