@@ -51,7 +51,9 @@ def test_the_emulator_passes_every_rule_and_nothing_moves_without_allow_motion(m
 
 # Each defect must fail its rule; other rules may fail only where the defect plausibly shows.
 DEFECTS = [
-    pytest.param([Defect.WATCHDOG], 0.0, "watchdog", {"watchdog"}, id="watchdog"),
+    # Without a watchdog the stall rule fails too whenever the host stalls the emulator for
+    # more than the hold time (a CI run paused it for 244 ms): that rule checks the watchdog.
+    pytest.param([Defect.WATCHDOG], 0.0, "watchdog", {"watchdog", "stall"}, id="watchdog"),
     pytest.param([Defect.ESTOP], 0.0, "estop", {"estop"}, id="estop", marks=pytest.mark.slow),
     pytest.param(
         [Defect.CRC],
