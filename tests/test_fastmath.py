@@ -1,5 +1,5 @@
-"""gaitlab.core.fastmath: atan2 within 2 ulp of libm (equal at the edges), tanh within 4e-16,
-the compiled code and the plain-Python fallback give the same bits."""
+"""gaitlab.core.fastmath: atan2 and acos within 2 ulp of libm (equal at the edges), tanh within
+4e-16, the compiled code and the plain-Python fallback give the same bits."""
 
 from __future__ import annotations
 
@@ -18,6 +18,12 @@ def _atan2_all(y, x, out):  # pragma: no cover - compiled
 
 
 @jit.kernel()
+def _acos_all(c, out):  # pragma: no cover - compiled
+    for i in range(c.shape[0]):
+        out[i] = fastmath.acos(c[i])
+
+
+@jit.kernel()
 def _tanh_all(v, out):  # pragma: no cover - compiled
     for i in range(v.shape[0]):
         out[i] = fastmath.tanh(v[i])
@@ -26,6 +32,12 @@ def _tanh_all(v, out):  # pragma: no cover - compiled
 def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     out = np.empty(len(x))
     _atan2_all(np.ascontiguousarray(y, float), np.ascontiguousarray(x, float), out)
+    return out
+
+
+def _acos(c: np.ndarray) -> np.ndarray:
+    out = np.empty(len(c))
+    _acos_all(np.ascontiguousarray(c, float), out)
     return out
 
 
@@ -94,6 +106,16 @@ def test_atan2_edges_are_libms(y, x):
         assert got == want and math.copysign(1.0, got) == math.copysign(1.0, want)
 
 
+def test_acos_is_within_two_ulp_of_libm_and_exact_at_the_ends():
+    rng = np.random.default_rng(9)
+    near_one = 1.0 - 10.0 ** rng.uniform(-16, 0, 200_000)
+    c = np.concatenate([rng.uniform(-1.0, 1.0, 500_000), near_one, -near_one])
+    assert _ulps(_acos(c), np.arccos(c)).max() <= 2.0
+    ends = np.array([1.0, -1.0, 0.0, -0.0])
+    np.testing.assert_array_equal(_acos(ends), [0.0, math.pi, math.pi / 2, math.pi / 2])
+    assert np.isnan(_acos(np.array([1.0 + 1e-15, -1.5, math.inf, math.nan]))).all()
+
+
 def test_tanh_is_within_4e_16_of_libm_and_odd():
     rng = np.random.default_rng(8)
     v = np.concatenate(
@@ -124,5 +146,8 @@ def test_compiled_and_plain_python_give_the_same_bits(points):
     tanh = getattr(fastmath.tanh, "py_func", fastmath.tanh)
     plain = np.array([atan2(a, b) for a, b in zip(y, x, strict=True)])
     np.testing.assert_array_equal(compiled, plain)
+    c = np.linspace(-1.0, 1.0, 4001)
+    acos = getattr(fastmath.acos, "py_func", fastmath.acos)
+    np.testing.assert_array_equal(_acos(c), [acos(a) for a in c])
     v = np.linspace(-21.0, 21.0, 4001)
     np.testing.assert_array_equal(_tanh(v), [tanh(a) for a in v])

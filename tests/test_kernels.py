@@ -130,6 +130,14 @@ def test_a_batch_gives_exactly_its_robots_run_one_by_one(a1, seed, correct):
         np.testing.assert_array_equal(flags_batch[robot], flags[0])
 
 
+def test_the_ik_reads_every_geometry_column_of_its_leg():
+    """The IK reads a leg's geometry as a tuple built before its loop over robots: one entry
+    per column, in order (a column added to the table must be added there too)."""
+    geo = np.arange(4.0 * ik_kernels.IK_COLUMNS).reshape(4, ik_kernels.IK_COLUMNS)
+    leg_geometry = getattr(ik_kernels._leg_geometry, "py_func", ik_kernels._leg_geometry)
+    assert leg_geometry(geo, 2) == tuple(geo[2])
+
+
 def test_the_fused_correction_is_foot_correction_apply(a1):
     """The feedback correction inside the kernel equals FootCorrection.apply on the mapping
     function's output (the feedback module's own definition)."""

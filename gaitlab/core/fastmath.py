@@ -1,20 +1,21 @@
-"""``atan2`` and ``tanh`` for the compiled kernels, without libm calls or data-dependent jumps.
+"""``atan2``, ``acos`` and ``tanh`` for the compiled kernels, without libm calls or jumps.
 
 Why. glibc's functions are calls numba can neither inline nor vectorise, and the generator's
 tick makes many: sixteen tanh per robot and RK4 substep in the CPG, an atan2 per leg for the
-phase. On a batch of robots with random phases the CPG's old tanh (expm1 behind a saturation
-test) cost about 200 ns per robot and substep, most of it in mispredicted jumps, against 27 ns
-for the rest of the substep. These two have no jumps, no calls and no table lookups, so that a
-loop of them over a block of robots (:mod:`gaitlab.core.block`) vectorises: four robots per
-AVX2 instruction. Measured in the kernels, only where it helps:
+phase, two atan2 and an acos per leg in the IK. On a batch of robots with random phases the
+CPG's old tanh (expm1 behind a saturation test) cost about 200 ns per robot and substep, most
+of it in mispredicted jumps, against 27 ns for the rest of the substep. These have no jumps, no
+calls and no table lookups, so that a loop of them over a block of robots
+(:mod:`gaitlab.core.block`) vectorises: four robots per AVX2 instruction. Measured in the
+kernels, only where it helps:
 
 * :func:`tanh` for the CPG's stance/swing switch: with it the CPG's derivative vectorises
   (90 ns per robot one at a time, 27 ns vectorised; the CPG step of a 4096-robot batch is
   about 40 % faster than with the earlier tanh, which read 2^(-j/8) from a table and kept the
   loop scalar);
-* :func:`atan2` for the phases. The IK keeps glibc's atan2 and acos: a block version of the
-  IK with these did not vectorise (LLVM gave no reason; not found in this session) and was
-  slower than glibc's scalar one, so it was not kept.
+* :func:`atan2` for the phases, and :func:`atan2` and :func:`acos` for the closed-form IK: its
+  loop over a block's robots vectorises with them (120 against 270-280 ns per robot for the
+  four legs with glibc's, one robot at a time, same-window A/B).
 
 atan2 is Cephes' method (S. L. Moshier, public domain): the argument is reduced to
 ``t = min(|x|, |y|) / max(|x|, |y|)`` in [0, 1]; above 0.66, ``atan(t) = pi/4 + atan((t - 1) /
@@ -23,11 +24,11 @@ the reduced argument is ``u + u^3 P(u^2) / Q(u^2)`` with Cephes' degree 4/5 coef
 and quadrant follow from the signs, as selects. pi/2, pi/4 and pi are added as two parts (the
 double nearest and the rest), which keeps the error near the axes at an ulp.
 
-Accuracy (``tests/test_fastmath.py``): atan2 is within 2 ulp of ``math.atan2`` over a million
-random arguments of every scale and quadrant, and equals it at the edges (signed zeros, axes,
-infinities, NaN: see the function). tanh is within 4e-16 of ``math.tanh`` (absolute: see its
-docstring). numba compiles without fast-math (no contraction into fused multiply-adds), so the
-compiled code and the plain-Python fallback give the same bits.
+Accuracy (``tests/test_fastmath.py``): atan2 and acos are within 2 ulp of libm over a million
+random arguments (acos over [-1, 1], near the ends too), and atan2 equals libm at the edges
+(signed zeros, axes, infinities, NaN: see the function). tanh is within 4e-16 of ``math.tanh``
+(absolute: see its docstring). numba compiles without fast-math (no contraction into fused
+multiply-adds), so the compiled code and the plain-Python fallback give the same bits.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import math
 
 from gaitlab.core.jit import kernel
 
-__all__ = ["TANH_SATURATES", "atan2", "tanh"]
+__all__ = ["TANH_SATURATES", "acos", "atan2", "tanh"]
 
 _P0 = -8.750608600031904122785e-01
 _P1 = -1.615753718733365076637e01
@@ -96,6 +97,16 @@ def atan2(y, x):  # pragma: no cover - compiled (tested through the fallback and
     lo = _PI_LOW - lo if left else lo
     angle = math.copysign(hi + lo, y)
     return angle if (x == x) & (y == y) else x + y
+
+
+@kernel(inline=True)
+def acos(c):  # pragma: no cover - compiled (tested through the fallback and compiled)
+    """``math.acos(c)`` to 2 ulp for c in [-1, 1], as the angle of (c, sqrt((1 - c)(1 + c)));
+    NaN outside [-1, 1]. Vectorises, as :func:`atan2` (the ``abs`` inside the square root
+    changes nothing where it is defined, and lets LLVM use the instruction instead of a call
+    to libm's sqrt, which sets errno for a negative argument)."""
+    s2 = (1.0 - c) * (1.0 + c)
+    return atan2(math.sqrt(abs(s2)) if s2 >= 0.0 else math.nan, c)
 
 
 TANH_SATURATES = 19.1

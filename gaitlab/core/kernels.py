@@ -53,12 +53,15 @@ from gaitlab.core.block import (
     LEG_FOOT,
     LEG_IDLE,
     LEG_PHASE,
+    LEG_Q,
+    LEG_RESIDUAL,
     LEG_STRIDE,
+    LEG_WITHIN,
     LEVEL,
-    leg_row,
+    leg_block,
 )
 from gaitlab.core.cpg_kernels import BLOCK_ROWS, STATE, rk4_block, substeps_for
-from gaitlab.core.ik_kernels import REACH_TOLERANCE, ik_robot
+from gaitlab.core.ik_kernels import REACH_TOLERANCE, ik_block
 from gaitlab.core.jit import ensure_entry, kernel, prange, register_entry
 
 __all__ = [
@@ -98,9 +101,10 @@ OUT_COLUMNS = 8
 
 
 @kernel(inline=True)
-def _foot(phase, sin2, cos2, amplitude, w, at, b, correct):  # noqa: PLR0913  # pragma: no cover
-    """Foot target at ``phase`` (eqs. 6-16 and the feedback correction) of the leg whose block
-    starts at ``at``, robot b of the block ``w``; sin2, cos2 are sin 2·phase and cos 2·phase.
+def _foot(phase, sin2, cos2, amplitude, w, v, b, correct):  # noqa: PLR0913  # pragma: no cover
+    """Foot target at ``phase`` (eqs. 6-16 and the feedback correction) of robot b of the block
+    ``w``, into the leg block view ``v`` (:func:`~gaitlab.core.block.leg_block`); sin2, cos2
+    are sin 2·phase and cos 2·phase.
     ``correct``: apply the block's correction rows (neutral ones where a robot has none: one
     version of the loop instead of one per combination, which compiled four times longer).
 
@@ -119,19 +123,18 @@ def _foot(phase, sin2, cos2, amplitude, w, at, b, correct):  # noqa: PLR0913  # 
     z0 = u - sin_2pi_u / _TWO_PI if swing else 0.0
     x0 *= amplitude
     z0 *= amplitude
-    fx = x0 * w[at + LEG_STRIDE * B + b] + w[at + LEG_IDLE * B + b]
-    fy = x0 * w[at + (LEG_STRIDE + 1) * B + b] + w[at + (LEG_IDLE + 1) * B + b]
-    fz = x0 * w[at + (LEG_STRIDE + 2) * B + b] + w[at + (LEG_IDLE + 2) * B + b]
+    fx = x0 * v[LEG_STRIDE * B + b] + v[LEG_IDLE * B + b]
+    fy = x0 * v[(LEG_STRIDE + 1) * B + b] + v[(LEG_IDLE + 1) * B + b]
+    fz = x0 * v[(LEG_STRIDE + 2) * B + b] + v[(LEG_IDLE + 2) * B + b]
     fz += w[HEIGHT * B + b] * z0
     if correct:
-        fx += x0 * w[at + LEG_DELTA * B + b]
-        fy += x0 * w[at + (LEG_DELTA + 1) * B + b]
-        fz += x0 * w[at + (LEG_DELTA + 2) * B + b]
-        level = LEVEL * B + b
-        fz = fx * w[level] + fy * w[level + B] + fz * w[level + 2 * B]
-    w[at + LEG_FOOT * B + b] = fx
-    w[at + (LEG_FOOT + 1) * B + b] = fy
-    w[at + (LEG_FOOT + 2) * B + b] = fz
+        fx += x0 * v[LEG_DELTA * B + b]
+        fy += x0 * v[(LEG_DELTA + 1) * B + b]
+        fz += x0 * v[(LEG_DELTA + 2) * B + b]
+        fz = fx * w[LEVEL * B + b] + fy * w[(LEVEL + 1) * B + b] + fz * w[(LEVEL + 2) * B + b]
+    v[LEG_FOOT * B + b] = fx
+    v[(LEG_FOOT + 1) * B + b] = fy
+    v[(LEG_FOOT + 2) * B + b] = fz
 
 
 @kernel(inline=True)
@@ -144,12 +147,12 @@ def _load_mapping(w, mapping, corr, first, count, levels, turns):  # pragma: no 
         row = 0 if one_row else n
         w[HEIGHT * B + b] = mapping[row, MAP_HEIGHT]
         for leg in range(_LEGS):
-            at = leg_row(leg, 0)
+            v = leg_block(w, leg)
             for k in range(3):
-                w[at + (LEG_STRIDE + k) * B + b] = mapping[row, MAP_STRIDE + 3 * leg + k]
-                w[at + (LEG_IDLE + k) * B + b] = mapping[row, MAP_P_IDLE + 3 * leg + k]
+                v[(LEG_STRIDE + k) * B + b] = mapping[row, MAP_STRIDE + 3 * leg + k]
+                v[(LEG_IDLE + k) * B + b] = mapping[row, MAP_P_IDLE + 3 * leg + k]
                 delta = corr[n, CORR_DELTA + 3 * leg + k] if turns else 0.0
-                w[at + (LEG_DELTA + k) * B + b] = delta
+                v[(LEG_DELTA + k) * B + b] = delta
         for k in range(3):  # without a posture correction: the z row of the identity
             level = corr[n, CORR_LEVEL + k] if levels else (1.0 if k == 2 else 0.0)
             w[(LEVEL + k) * B + b] = level
@@ -183,43 +186,40 @@ def _tick(
         first = block * B
         robots = min(B, count - first)
         w = np.empty(BLOCK_ROWS * B)
-        scratch = np.empty((1, _LEGS, 3))
-        q = np.empty((1, _LEGS, 3))
-        within = np.empty((1, _LEGS), dtype=np.bool_)
-        residual = np.empty((1, _LEGS))
         rk4_block(z, cpg, first, robots, substeps, h, w)
         _load_mapping(w, mapping, corr, first, robots, levels, turns)
         for b in range(robots):
             w[AMPLITUDE * B + b] = amplitude[first + b]
         for leg in range(z.shape[1]):  # a run-time count: not unrolled into four copies
-            at = leg_row(leg, 0)
-            x_row = (STATE + 2 * leg) * B
+            v = leg_block(w, leg)
+            xy = w[(STATE + 2 * leg) * B : (STATE + 2 * leg + 2) * B]
             for b in range(robots):
-                x = w[x_row + b]
-                y = w[x_row + B + b]
+                x = xy[b]
+                y = xy[B + b]
                 phase = fastmath.atan2(y, x)
-                w[at + LEG_PHASE * B + b] = phase
+                v[LEG_PHASE * B + b] = phase
                 # sin and cos of twice the phase: 2 x y / r^2, (x^2 - y^2) / r^2.
                 r2 = x * x + y * y
                 inv_r2 = 1.0 / r2 if r2 > 0.0 else 0.0
                 sin2 = 2.0 * x * y * inv_r2
                 cos2 = (x - y) * (x + y) * inv_r2
-                _foot(phase, sin2, cos2, w[AMPLITUDE * B + b], w, at, b, levels or turns)
-        for b in range(robots):
-            n = first + b
-            for leg in range(_LEGS):
-                at = leg_row(leg, 0)
-                out[n, leg, OUT_PHASE] = w[at + LEG_PHASE * B + b]
+                _foot(phase, sin2, cos2, w[AMPLITUDE * B + b], w, v, b, levels or turns)
+        if solve_ik:
+            ik_block(w, robots, geo, signs, 0)
+        for leg in range(_LEGS):
+            v = leg_block(w, leg)
+            for b in range(robots):
+                n = first + b
+                out[n, leg, OUT_PHASE] = v[LEG_PHASE * B + b]
                 for k in range(3):
-                    out[n, leg, OUT_FEET + k] = w[at + (LEG_FOOT + k) * B + b]
-            if solve_ik:
-                ik_robot(out, OUT_FEET, n, geo, signs, q, within, residual, 0, scratch)
-                for leg in range(_LEGS):
+                    out[n, leg, OUT_FEET + k] = v[(LEG_FOOT + k) * B + b]
+                if solve_ik:
                     for k in range(3):
-                        out[n, leg, OUT_Q + k] = q[0, leg, k]
-                    out[n, leg, OUT_RESIDUAL] = residual[0, leg]
-                    flags[n, leg, 0] = within[0, leg]
-                    flags[n, leg, 1] = residual[0, leg] < REACH_TOLERANCE
+                        out[n, leg, OUT_Q + k] = v[(LEG_Q + k) * B + b]
+                    res = v[LEG_RESIDUAL * B + b]
+                    out[n, leg, OUT_RESIDUAL] = res
+                    flags[n, leg, 0] = v[LEG_WITHIN * B + b] != 0.0
+                    flags[n, leg, 1] = res < REACH_TOLERANCE
     return substeps
 
 
@@ -234,17 +234,14 @@ def map_feet(phase, mapping, amplitude, feet):  # pragma: no cover - compiled
         robots = min(B, count - first)
         _load_mapping(w, mapping, no_correction, first, robots, False, False)
         for leg in range(_LEGS):
-            at = leg_row(leg, 0)
+            v = leg_block(w, leg)
             for b in range(robots):
                 p = phase[first + b, leg]
                 sin2 = math.sin(2.0 * p)
                 cos2 = math.cos(2.0 * p)
-                _foot(p, sin2, cos2, amplitude[first + b], w, at, b, False)
-        for b in range(robots):
-            for leg in range(_LEGS):
-                at = leg_row(leg, LEG_FOOT)
+                _foot(p, sin2, cos2, amplitude[first + b], w, v, b, False)
                 for k in range(3):
-                    feet[first + b, leg, k] = w[at + k * B + b]
+                    feet[first + b, leg, k] = v[(LEG_FOOT + k) * B + b]
 
 
 generator_tick = kernel()(_tick)
