@@ -108,6 +108,22 @@ def test_bench_prints_json_with_the_required_keys(capsys):
     assert figures["startup_s"] > 0 and "jit_compile_s" not in figures  # no cold compile
 
 
+def test_bench_stdout_is_the_json_object_alone(capsys, monkeypatch):
+    """What a section prints (viser prints "Server stopped" when the UI bench's server stops)
+    goes to stderr: ``gaitlab bench | jq`` must parse."""
+    import gaitlab.app.bench
+
+    def noisy_bench(model, *, quick, sections):
+        print("(viser) Server stopped")
+        return {"robot": model.name, "tick_us": 1.0}
+
+    monkeypatch.setattr(gaitlab.app.bench, "run_bench", noisy_bench)
+    assert main(["bench", "--only", "ui"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {"robot": "a1", "tick_us": 1.0}
+    assert "Server stopped" in err
+
+
 def test_presets_listing_and_help(capsys):
     assert main(["presets"]) == 0
     out = capsys.readouterr().out

@@ -7,6 +7,7 @@ file) exits with status 2 and one line ``gaitlab: error: ...``, never a tracebac
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -212,7 +213,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from gaitlab.robot.catalog import load_robot
 
     sections = tuple(args.only) if args.only else ("generator", "sim", "serial", "tune", "ui")
-    print(json.dumps(run_bench(load_robot(args.robot), quick=args.quick, sections=sections)))
+    # stdout carries the JSON object alone (``gaitlab bench | jq``): what the sections print
+    # (viser's "Server stopped", for one) goes to stderr.
+    with contextlib.redirect_stdout(sys.stderr):
+        figures = run_bench(load_robot(args.robot), quick=args.quick, sections=sections)
+    print(json.dumps(figures))
     return 0
 
 
