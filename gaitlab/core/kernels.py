@@ -72,9 +72,10 @@ __all__ = [
     "tick",
 ]
 
-PARALLEL_MIN_ROBOTS = 256
-"""Batches of at least this many robots run on all cores (below, threads cost more than they
-save: a robot's tick is about 1 us)."""
+PARALLEL_MIN_ROBOTS = 128
+"""Batches of at least this many robots run on all cores. Measured on 2 cores, random states:
+64 robots 28 us a tick on one core, 27 on two (the threads cost what they save); 128 robots 53
+against 32 us; 256 robots 103 against 45 us."""
 
 _LEGS = 4
 B = BLOCK_ROBOTS
