@@ -10,11 +10,15 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
 import gaitlab.serial as p
+from gaitlab.serial import checks
+from gaitlab.serial import messages as m
+from gaitlab.serial.codes import Fault, State
 from gaitlab.serial.conformance import RULES, run_checks
 from gaitlab.serial.firmware import Defect
 
@@ -160,3 +164,54 @@ def test_check_device_refuses_bad_arguments():
         timeout=60,
     )
     assert done.returncode == 2 and "invalid choice" in done.stderr
+
+
+class _Timeline:
+    """A probe replaying a telemetry timeline around a stall (the stall rule reads only these)."""
+
+    def __init__(self, telemetry, sent):
+        self.telemetry = telemetry
+        self.sent = sent
+
+    def telemetry_between(self, start, end):
+        return list(self.telemetry)
+
+
+class _QuietSuite(checks.Suite):
+    def arm(self):
+        pass
+
+    def disarm(self):
+        pass
+
+    def stream(self, seconds, target=None):
+        return 0.0
+
+
+def _stall_rule_on(state, faults, applied_seq, applied_sent_ago):
+    now = time.monotonic()
+    tel = [
+        (now - 0.60, m.Telemetry(state=State.ARMED, last_target_seq=40, mcu_time_us=0)),
+        (now - 0.59, m.Telemetry(state=State.ARMED, last_target_seq=41, mcu_time_us=10_000)),
+        # the device's clock jumps 540 ms: a stall
+        (now - 0.05, m.Telemetry(state=state, faults=faults, last_target_seq=applied_seq,
+                                 mcu_time_us=550_000)),
+        (now, m.Telemetry(state=state, faults=faults, last_target_seq=applied_seq,
+                          mcu_time_us=600_000)),
+    ]  # fmt: skip
+    sent = {50: (now - 0.30, m.Targets()), 77: (now - applied_sent_ago, m.Targets())}
+    suite = _QuietSuite(_Timeline(tel, sent), allow_motion=False, telemetry_rate=100, slack=0.02)
+    return checks._check_stall(suite)
+
+
+def test_the_stall_rule_accepts_a_hold_resumed_by_a_fresh_target_in_the_same_step():
+    """After a stall the step discards the backlog, then handles what arrived since: a fresh
+    TARGETS may end the HOLD before the step's telemetry (a CI run caught the C firmware so)."""
+    watchdog = int(Fault.WATCHDOG)
+    figure = _stall_rule_on(State.ARMED, watchdog, applied_seq=77, applied_sent_ago=0.06)
+    assert "resumed by a fresh TARGETS + WATCHDOG" in figure
+    assert "HOLD + WATCHDOG" in _stall_rule_on(State.HOLD, watchdog, 41, 0.06)
+    with pytest.raises(checks.CheckFailed, match="WATCHDOG not set"):
+        _stall_rule_on(State.ARMED, 0, applied_seq=77, applied_sent_ago=0.06)
+    with pytest.raises(checks.CheckFailed):  # the backlog applied: sent during the stall
+        _stall_rule_on(State.ARMED, watchdog, applied_seq=50, applied_sent_ago=0.30)

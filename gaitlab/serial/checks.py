@@ -260,21 +260,32 @@ def _check_stall(s: Suite) -> str:
     t_before, (t_after, first_after) = tels[gaps[0] - 1][0], tels[gaps[0]]
     gap_ms = 1000 * (t_after - t_before)
     watchdog = bool(first_after.faults & Fault.WATCHDOG)
-    s.need(
-        first_after.state in (State.HOLD, State.LIMP) and watchdog,
-        f"after a {gap_ms:.0f} ms stall: {State(first_after.state).name}, "
-        f"WATCHDOG {'set' if watchdog else 'not set'}",
-    )
     during = {
         seq
         for seq, (t, msg) in probe.sent.items()
         if isinstance(msg, m.Targets) and t_before + s.period + 0.005 < t < t_after - s.slack
     }
+    # Held, or held and already resumed in the same step by a TARGETS sent after the stall
+    # (the step handles every frame that arrived after the discarded backlog, then reports:
+    # seen when the host was paused too and sent right away as it woke).
+    sent = probe.sent.get(first_after.last_target_seq)
+    resumed = (
+        first_after.state == State.ARMED
+        and sent is not None
+        and isinstance(sent[1], m.Targets)
+        and sent[0] >= t_after - s.slack
+    )
+    s.need(
+        (first_after.state in (State.HOLD, State.LIMP) or resumed) and watchdog,
+        f"after a {gap_ms:.0f} ms stall: {State(first_after.state).name}, "
+        f"WATCHDOG {'set' if watchdog else 'not set'}",
+    )
     later = {tel.last_target_seq for _, tel in probe.telemetry_between(t_after, time.monotonic())}
     applied = later & during
     s.need(not applied, f"{len(applied)} TARGETS sent during a {gap_ms:.0f} ms stall were applied")
     s.disarm()
-    return f"{gap_ms:.0f} ms stall: {State(first_after.state).name} + WATCHDOG, backlog dropped"
+    state = "resumed by a fresh TARGETS" if resumed else State(first_after.state).name
+    return f"{gap_ms:.0f} ms stall: {state} + WATCHDOG, backlog dropped"
 
 
 def _targets_applied(s: Suite) -> str:
@@ -542,7 +553,11 @@ RULES: tuple[tuple[str, Callable[[Suite], str], str], ...] = (
     ("handshake", _handshake, "HELLO_REPLY v1, 12 joints; telemetry"),
     ("configure", _configure, "CONFIGURE/SET_LIMITS/SET_REST OK; bad value refused"),
     ("no_motion_before_arm", _no_motion_before_arm, "TARGETS ignored until ARM"),
-    ("stall", _stall, "after a stall: HOLD/LIMP + WATCHDOG; backlog not applied"),
+    (
+        "stall",
+        _stall,
+        "after a stall: HOLD/LIMP (or resumed by a fresh target) + WATCHDOG; backlog not applied",
+    ),
     ("targets_applied", _targets_applied, "ARMED; last_target_seq = last sent"),
     ("clamping", _clamping, "TARGET_CLAMPED; nothing moves"),
     ("sequence", _sequence, "d = 0 and d >= 32768 not applied"),
