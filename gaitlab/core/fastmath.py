@@ -115,18 +115,11 @@ TANH_SATURATES = 19.1
 _LN2_HI = 6.93145751953125e-01  # ln(2) in two parts; j * _LN2_HI is exact for j < 2^11
 _LN2_LO = 1.42860682030941723212e-06
 _INV_LN2 = 1.0 / math.log(2.0)
-_C2 = 1.0 / 2.0
-_C3 = 1.0 / 6.0
-_C4 = 1.0 / 24.0
-_C5 = 1.0 / 120.0
-_C6 = 1.0 / 720.0
-_C7 = 1.0 / 5040.0
-_C8 = 1.0 / 40320.0
-_C9 = 1.0 / 362880.0
-_C10 = 1.0 / 3628800.0
-_C11 = 1.0 / 39916800.0
-_C12 = 1.0 / 479001600.0
-_C13 = 1.0 / 6227020800.0
+_C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11, _C12, _C13 = (
+    1.0 / math.factorial(k) for k in range(2, 14)
+)  # 1 / k!: exact factorials (below 2^53), each quotient correctly rounded
+_POWERS_OF_TWO = ((32.0, 2.0**-32), (16.0, 2.0**-16), (8.0, 2.0**-8), (4.0, 2.0**-4), (2.0, 0.25))
+"""(bit, 2^-bit) for 2^-j, largest first (the last bit, 1, is the final select)."""
 
 
 @kernel(inline=True)
@@ -151,16 +144,10 @@ def tanh(v):  # pragma: no cover - compiled (tested through the fallback and com
     r8 = r4 * r4
     e = ((1.0 + r) + r2 * (_C2 + r * _C3)) + r4 * ((_C4 + r * _C5) + r2 * (_C6 + r * _C7))
     e += r8 * (((_C8 + r * _C9) + r2 * (_C10 + r * _C11)) + r4 * (_C12 + r * _C13))
-    # 2^-j: bit by bit, largest first (written out: a loop would not vectorise).
-    scale = 2.0**-32 if j >= 32.0 else 1.0
-    j = j - 32.0 if j >= 32.0 else j
-    scale = scale * 2.0**-16 if j >= 16.0 else scale
-    j = j - 16.0 if j >= 16.0 else j
-    scale = scale * 2.0**-8 if j >= 8.0 else scale
-    j = j - 8.0 if j >= 8.0 else j
-    scale = scale * 2.0**-4 if j >= 4.0 else scale
-    j = j - 4.0 if j >= 4.0 else j
-    scale = scale * 0.25 if j >= 2.0 else scale
-    j = j - 2.0 if j >= 2.0 else j
+    scale = 1.0  # 2^-j, bit by bit (a loop over a constant tuple: unrolled, vectorises)
+    for bit, factor in _POWERS_OF_TWO:
+        has = j >= bit
+        scale = scale * factor if has else scale
+        j = j - bit if has else j
     w = (scale * 0.5 if j >= 1.0 else scale) * e
     return math.copysign((1.0 - w) / (1.0 + w), v) if v == v else v
