@@ -18,12 +18,11 @@ import numpy as np
 from gaitlab.core import fastmath
 from gaitlab.core.block import (
     BLOCK_ROBOTS,
+    CPG_AT,
     LEG_FOOT,
     LEG_Q,
     LEG_RESIDUAL,
-    LEG_ROWS,
     LEG_WITHIN,
-    LEGS_AT,
     leg_block,
 )
 from gaitlab.core.jit import kernel, register_entry
@@ -179,7 +178,7 @@ def ik_block(w, count, geo, signs, candidate):  # pragma: no cover - compiled
 def _ik_solve(targets, geo, signs, candidate, q, within, residual):  # pragma: no cover
     """Closed-form IK for targets (N, 4, 3) into q (N, 4, 3), within (N, 4), residual (N, 4),
     a block of robots at a time (``candidate``: see :func:`ik_block`)."""
-    w = np.empty((LEGS_AT + _LEGS * LEG_ROWS) * B)  # the block's rows up to the CPG's
+    w = np.empty(CPG_AT * B)  # the block's rows up to the CPG's
     count = targets.shape[0]
     for first in range(0, count, B):
         robots = min(B, count - first)

@@ -250,8 +250,6 @@ generator_tick = kernel()(_tick)
 generator_tick_parallel = kernel(parallel=True, name="_tick_parallel")(_tick)
 """The same kernel, compiled with the loop over robots on all cores."""
 
-"""The closed-form IK kernel."""
-
 
 def _tick_signature(nb):  # type: ignore[no-untyped-def]
     t = nb.types
