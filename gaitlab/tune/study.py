@@ -432,20 +432,18 @@ def run_study(
                 raise _StopRequested
             n = min(executor.workers, config.trials - done)
             asked: list[Any] = []
-            told: set[int] = set()
             for _ in range(n):
                 asked.append(study.ask(distributions))
             batch = [config.space.apply(config.start.params, t.params) for t in asked]
             outcomes = evaluate_params(config, executor, batch)
             if stopping():  # the episodes were cut short: not results
                 raise _StopRequested
-            for trial, outcome in zip(asked, outcomes, strict=True):
+            for told, (trial, outcome) in enumerate(zip(asked, outcomes, strict=True), 1):
                 trial.set_user_attr(OUTCOME_ATTR, outcome.as_json())
                 if outcome.values is None:
                     frozen = study.tell(trial, state=TrialState.FAIL)
                 else:
                     frozen = study.tell(trial, list(outcome.values))
-                told.add(trial.number)
                 new_trials += 1
                 best = pick_best(study, config.objectives)
                 if best is not None and best.number != best_number:
@@ -457,7 +455,7 @@ def run_study(
                         t.state == TrialState.FAIL and counted(t)
                         for t in study.get_trials(deepcopy=False)
                     )
-                    progress(done + len(told), config.trials, best, failed)
+                    progress(done + told, config.trials, best, failed)
                 if after_trial is not None:
                     after_trial(frozen)
             if out is not None:
@@ -469,8 +467,8 @@ def run_study(
         loop_seconds = time.perf_counter() - loop_start
         with _sigint_ignored():
             # Every trial still running was cut short: asked but not told, or asked just as
-            # Ctrl-C came. One told just before Ctrl-C (not yet in ``told``) is finished and
-            # its result is whole: it stays as it is.
+            # Ctrl-C came. One told just before Ctrl-C is finished and its result is whole: it
+            # stays as it is.
             _fail_abandoned(study, storage)
             best = pick_best(study, config.objectives)
             write_files(best)
