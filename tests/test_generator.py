@@ -83,6 +83,10 @@ def test_unreachable_targets_are_flagged_not_clipped(a1):
     flags = [gen.step() for _ in range(300)]
     assert any(not s.ok.all() for s in flags)
     assert all(np.isfinite(s.q).all() for s in flags)
+    # The kernel's count of failed legs (what the runner tests each tick) matches the flags.
+    assert all(s.failed_legs == np.count_nonzero(~(s.reachable & s.within_limits)) for s in flags)
+    rebuilt = GaitSample(**{**vars(flags[-1]), "failed_legs": -1})
+    assert rebuilt.failed_legs == flags[-1].failed_legs  # counted when not given
 
 
 def _spec_values():

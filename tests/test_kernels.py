@@ -76,12 +76,13 @@ def kernel_inputs(model, count: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_tick(inputs: dict[str, np.ndarray], rows: slice, substeps: int, *, correct: bool):
-    """kernels.tick on the robots ``rows``: (z, out, flags) after the tick."""
+    """kernels.tick on the robots ``rows``: (z, out, flags) after the tick; checks the failed
+    legs it returns against the flags (a reduction over the parallel loop for large batches)."""
     z = np.array(inputs["z"][rows])  # a copy: the kernel advances it in place
     n = len(z)
     out = np.empty((n, 4, kernels.OUT_COLUMNS))
     flags = np.empty((n, 4, 2), dtype=bool)
-    kernels.tick(
+    used, failed = kernels.tick(
         z,
         np.ascontiguousarray(inputs["cpg"][rows]),
         np.ascontiguousarray(inputs["mapping"][rows]),
@@ -97,6 +98,8 @@ def run_tick(inputs: dict[str, np.ndarray], rows: slice, substeps: int, *, corre
         out,
         flags,
     )
+    assert used == substeps
+    assert failed == np.count_nonzero(~(flags[..., 0] & flags[..., 1]))
     return z, out, flags
 
 
@@ -179,6 +182,7 @@ def test_a_robot_with_numeric_ik_walks_through_the_same_kernel(tmp_path: Path):
     for _ in range(30):
         sample = gen.step()
     assert sample.reachable.all()
+    assert sample.failed_legs == np.count_nonzero(~(sample.reachable & sample.within_limits))
     np.testing.assert_allclose(model.forward_kinematics(sample.q[0]), sample.feet[0], atol=1e-6)
 
 

@@ -525,9 +525,7 @@ class Runner(RealTimeLoop, RunnerFeedback, CommandMethods):
         return self._stance_pose(height)
 
     def _safe_target(self, sample: GaitSample) -> np.ndarray:
-        # One robot: (1, 4) flags. all() over lists: numpy's reductions (and views) cost several
-        # times more in a loop whose caches the physics step has just flushed.
-        if all(sample.reachable.tolist()[0]) and all(sample.within_limits.tolist()[0]):
+        if not sample.failed_legs:  # the common tick: one integer, no array read
             return sample.q[0]
         ok = (sample.reachable & sample.within_limits)[0]
         self._ik_failures += 1

@@ -41,6 +41,7 @@ RK4 substep count (chosen for the whole batch, as :meth:`HopfNetwork.step` alway
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -177,12 +178,15 @@ def _tick(
         out: (N, 4, OUT_COLUMNS) phase, feet, q, residual. flags: (N, 4, 2) bool within the
             limits, reachable (residual < REACH_TOLERANCE).
 
-    Returns the substeps used.
+    Returns the substeps used and the number of legs, over all robots, whose solution is
+    unreachable or outside the joint limits (0 without ``solve_ik``): a caller sees at once
+    whether every target may be sent.
     """
     count = z.shape[0]
     if substeps < 0:
         substeps = substeps_for(z, cpg, dt)
     h = dt / max(substeps, 1)
+    failed = 0
     for block in prange((count + B - 1) // B):
         first = block * B
         robots = min(B, count - first)
@@ -219,9 +223,13 @@ def _tick(
                         out[n, leg, OUT_Q + k] = v[(LEG_Q + k) * B + b]
                     res = v[LEG_RESIDUAL * B + b]
                     out[n, leg, OUT_RESIDUAL] = res
-                    flags[n, leg, 0] = v[LEG_WITHIN * B + b] != 0.0
-                    flags[n, leg, 1] = res < REACH_TOLERANCE
-    return substeps
+                    within = v[LEG_WITHIN * B + b] != 0.0
+                    reachable = res < REACH_TOLERANCE
+                    flags[n, leg, 0] = within
+                    flags[n, leg, 1] = reachable
+                    if not (within and reachable):
+                        failed += 1  # a reduction in the parallel loop
+    return substeps, failed
 
 
 @kernel()
@@ -255,7 +263,7 @@ def _tick_signature(nb):  # type: ignore[no-untyped-def]
     t = nb.types
     c2, f1 = t.Array(t.complex128, 2, "C"), t.Array(t.float64, 1, "C", readonly=True)
     f2 = t.Array(t.float64, 2, "C", readonly=True)
-    return t.int64(
+    return t.UniTuple(t.int64, 2)(
         c2,
         f2,
         f2,
@@ -293,6 +301,17 @@ def _prepare_parallel() -> None:
     _parallel_ready = True
 
 
+def tick_kernel(num_robots: int) -> Any:
+    """The compiled :func:`generator_tick` for a batch of ``num_robots``: one core for small
+    batches, all cores from :data:`PARALLEL_MIN_ROBOTS` (the parallel kernel is prepared on
+    first use). A generator, whose batch size is fixed, looks it up once."""
+    if num_robots < PARALLEL_MIN_ROBOTS:
+        return generator_tick
+    if not _parallel_ready:
+        _prepare_parallel()
+    return generator_tick_parallel
+
+
 def tick(
     z: np.ndarray,
     cpg: np.ndarray,
@@ -308,16 +327,10 @@ def tick(
     solve_ik: bool,
     out: np.ndarray,
     flags: np.ndarray,
-) -> int:
-    """:func:`generator_tick` on one core for small batches, on all cores for large ones;
-    returns the RK4 substeps used."""
-    if len(z) >= PARALLEL_MIN_ROBOTS:
-        if not _parallel_ready:
-            _prepare_parallel()
-        run = generator_tick_parallel
-    else:
-        run = generator_tick
-    return run(
+) -> tuple[int, int]:
+    """:func:`generator_tick` on the kernel :func:`tick_kernel` picks for ``len(z)`` robots;
+    returns the RK4 substeps used and the legs that failed (:func:`generator_tick`)."""
+    return tick_kernel(len(z))(
         z,
         cpg,
         mapping,

@@ -1,11 +1,12 @@
 """The gait generator: CPG network -> mapping function -> leg IK, for one robot model.
 
 This is the paper's Fig. 2 as one object. A tick is one call of the compiled kernel
-:func:`gaitlab.core.kernels.tick` (CPG, mapping and, for the standard leg layout, the closed-form
-IK, fused), for one robot or a batch alike; a robot with another layout gets its joint angles
-from the numeric solver (numpy) after the kernel. It owns the oscillator state, the current
-parameters (one :class:`GaitParams` per robot) and the last joint solution (the warm start of a
-numerical IK). A batch of N robots shares one robot model; each robot has its own parameters.
+:func:`gaitlab.core.kernels.tick_kernel` gives (CPG, mapping and, for the standard leg layout,
+the closed-form IK, fused), for one robot or a batch alike; a robot with another layout gets its
+joint angles from the numeric solver (numpy) after the kernel. It owns the oscillator state, the
+current parameters (one :class:`GaitParams` per robot) and the last joint solution (the warm
+start of a numerical IK). A batch of N robots shares one robot model; each robot has its own
+parameters.
 
 Parameter changes are atomic: :meth:`GaitGenerator.set_params` validates and precomputes
 everything first and swaps it in only when all of it succeeded, so a bad value changes nothing.
@@ -65,6 +66,16 @@ class GaitSample:
     """(N, 4): the IK reached the foot target."""
     within_limits: np.ndarray
     """(N, 4): the solution respects the URDF joint limits."""
+    failed_legs: int = -1
+    """Legs, over all robots, that are unreachable or outside the limits: 0 when every target
+    may be sent as it is (one test per tick instead of two over arrays). Counted from the flags
+    when not given."""
+
+    def __post_init__(self) -> None:
+        if self.failed_legs < 0:
+            object.__setattr__(
+                self, "failed_legs", _failed_legs(self.reachable, self.within_limits)
+            )
 
     @property
     def ok(self) -> np.ndarray:
@@ -79,6 +90,7 @@ def _sample(
     q: np.ndarray,
     reachable: np.ndarray,
     within_limits: np.ndarray,
+    failed_legs: int,
 ) -> GaitSample:
     """A :class:`GaitSample` built without the dataclass ``__init__`` (one per control tick:
     see :mod:`gaitlab.frozen`)."""
@@ -91,8 +103,13 @@ def _sample(
             "q": q,
             "reachable": reachable,
             "within_limits": within_limits,
+            "failed_legs": failed_legs,
         },
     )
+
+
+def _failed_legs(reachable: np.ndarray, within_limits: np.ndarray) -> int:
+    return int(np.count_nonzero(~(np.asarray(reachable) & np.asarray(within_limits))))
 
 
 @dataclass(frozen=True)
@@ -166,6 +183,8 @@ class GaitGenerator:
         self._out_shape = (self.num_robots, NUM_LEGS, kernels.OUT_COLUMNS)
         self._flags_shape = (self.num_robots, NUM_LEGS, 2)
         self._correction_table = self._no_correction
+        self._kernel = kernels.tick_kernel(self.num_robots)
+        self._kernel_tables: tuple[object, ...] | None = None
         ik = model.ik
         self._fused_ik = isinstance(ik, ClosedFormLegIK)
         if isinstance(ik, ClosedFormLegIK):
@@ -199,6 +218,7 @@ class GaitGenerator:
         if not isinstance(prepared, PreparedParams) or len(prepared.params) != self.num_robots:
             raise ParameterError("apply: expects PreparedParams from this generator's prepare()")
         self._coeffs = prepared
+        self._kernel_tables = None
 
     def prepare(self, params: GaitParams | Sequence[GaitParams]) -> PreparedParams:
         """Validate ``params`` (one for all robots, or one per robot) and precompute.
@@ -271,6 +291,7 @@ class GaitGenerator:
                 raise ParameterError(f"amplitude: must be in [0, 1], got {scalar}")
             self._amplitude = 1.0 if scalar == 1.0 else scalar
             self._amplitude_column = np.full(self.num_robots, scalar)
+            self._kernel_tables = None
             return
         if value.shape != (self.num_robots,) or not ((value >= 0) & (value <= 1)).all():
             raise ParameterError(
@@ -278,6 +299,7 @@ class GaitGenerator:
             )
         self._amplitude = value.reshape(-1, 1).copy()
         self._amplitude_column = np.ascontiguousarray(value, dtype=float).copy()
+        self._kernel_tables = None
 
     @property
     def correction(self) -> FootCorrection | None:
@@ -301,6 +323,7 @@ class GaitGenerator:
                 f"correction: expected a FootCorrection for {self.num_robots} robot(s) or None"
             )
         self._correction = correction
+        self._kernel_tables = None
         if correction is None:
             self._correction_table = self._no_correction
         else:
@@ -333,25 +356,13 @@ class GaitGenerator:
     def _tick(self, dt: float, substeps: int) -> GaitSample:
         """The fused kernel: ``substeps`` RK4 substeps of the CPG over ``dt`` (-1: as many as
         the step needs, 0: none), then mapping, feedback correction and IK."""
-        coeffs = self._coeffs
-        correction = self._correction
         out = np.empty(self._out_shape)
         flags = np.empty(self._flags_shape, dtype=bool)
-        used = kernels.tick(
-            self._network.advance_state(),
-            coeffs.cpg.table,
-            coeffs.trajectory.table,
-            self._amplitude_column,
-            self._correction_table,
-            correction is not None and correction.levels,
-            correction is not None and correction.turns,
-            self._ik_geometry,
-            self._ik_signs,
-            dt,
-            substeps,
-            self._fused_ik,
-            out,
-            flags,
+        tables = self._kernel_tables
+        if tables is None:  # the parameters, the amplitude or the correction changed
+            tables = self._kernel_tables = self._build_kernel_tables()
+        used, failed = self._kernel(
+            self._network.advance_state(), *tables, dt, substeps, self._fused_ik, out, flags
         )
         if used:
             self._network.last_substeps = used
@@ -364,8 +375,24 @@ class GaitGenerator:
         else:
             ik = self.model.ik.solve(feet, q_seed=self._q)
             q, within, reachable = ik.q, ik.within_limits, ik.reachable
+            failed = _failed_legs(reachable, within)
         self._q = q
-        return _sample(self._t, phase, feet, q, reachable, within)
+        return _sample(self._t, phase, feet, q, reachable, within, failed)
+
+    def _build_kernel_tables(self) -> tuple[object, ...]:
+        """The kernel's arguments between the state and ``dt``, as of now (rebuilt by the next
+        tick after :meth:`apply`, :meth:`set_amplitude` or :meth:`set_correction`)."""
+        correction = self._correction
+        return (
+            self._coeffs.cpg.table,
+            self._coeffs.trajectory.table,
+            self._amplitude_column,
+            self._correction_table,
+            correction is not None and correction.levels,
+            correction is not None and correction.turns,
+            self._ik_geometry,
+            self._ik_signs,
+        )
 
     def preview_cycle(self, robot: int = 0, samples: int = 96) -> CyclePreview:
         """One full cycle of every foot of robot ``robot`` under the current parameters."""
