@@ -406,16 +406,20 @@ class PyBulletBackend(Backend):
                 backend, or no :meth:`reset` yet.
         """
         targets = self._checked_target_values(q_target)
-        pb = self._live()
-        if self._state is None:
+        if self._client is None or self._state is None:  # one test on the common path
+            self._live()  # raises if closed
             raise BackendError("call reset() before step()")
         try:
             self._set_motors(targets, *self._motor_settings)
-            for _ in range(self.physics_substeps):
+            substeps = self.physics_substeps
+            if substeps == 1:  # the usual case: no loop to set up
                 self._step_simulation()
-            self._physics_steps += self.physics_substeps
+            else:
+                for _ in range(substeps):
+                    self._step_simulation()
+            self._physics_steps += substeps
             self._state = self._read_state()
-        except pb.error as exc:
+        except self._pb.error as exc:
             raise BackendError(f"PyBullet lost the simulation: {exc}") from exc
         return self._state
 
@@ -476,6 +480,12 @@ class PyBulletBackend(Backend):
         from the two poses, exactly as Bullet integrated it
         (:func:`~gaitlab.backends.pybullet_state.com_velocity_from_poses`), and is derived
         when read instead of queried.
+
+        One flat function, the contacts included: this runs after every physics step, whose
+        memory traffic has evicted this code and its objects from the caches, and there each
+        call and each intermediate container costs several times what it costs in a warm loop
+        (measured: the same work split over four helpers made the loop 7 to 9 us slower per
+        tick, a fifth of its overhead over bare stepping).
         """
         com_pose = self._get_base_pose()
         before = self._com_pose_before
@@ -485,7 +495,23 @@ class PyBulletBackend(Backend):
         # Only one physics step per tick makes this tick's pose the next one's "before".
         self._com_pose_before = com_pose if self.physics_substeps == 1 else None
         joints = joint_readings(self._get_joint_states())
-        foot_contact, body_contact = self._contacts(com_pose, joints)
+        # Contacts between the robot and the plane that carry a load: a foot's, or another
+        # link's (then located: see _contacts_elsewhere).
+        foot_contact = [False] * NUM_LEGS
+        elsewhere = None
+        foot_of_link = self._foot_of_link
+        for point in self._get_contacts():
+            if point[_CONTACT_NORMAL_FORCE] > MIN_CONTACT_FORCE:
+                leg = foot_of_link.get(point[_CONTACT_LINK_A])
+                if leg is not None:
+                    foot_contact[leg] = True
+                elif elsewhere is None:
+                    elsewhere = [point[_CONTACT_POSITION_ON_A]]
+                else:
+                    elsewhere.append(point[_CONTACT_POSITION_ON_A])
+        body_contact = False
+        if elsewhere is not None:  # rare on most robots
+            body_contact = self._contacts_elsewhere(elsewhere, com_pose, joints, foot_contact)
         return PyBulletState.from_readings(
             t=self._physics_steps * self.physics_timestep,
             com_pose=com_pose,
@@ -499,34 +525,26 @@ class PyBulletBackend(Backend):
             legs=self._legs,
         )
 
-    def _contacts(
-        self, com_pose: tuple[Any, Any], joints: JointReadings
-    ) -> tuple[list[bool], bool]:
-        """4 flags, feet touching the ground, and whether another link does, from the contact points
-        between the robot and the plane that carry a load (``com_pose``: PyBullet's base pose,
-        ``joints`` the joint readings, used only for a point on a link other than a foot,
-        see :data:`FOOT_CONTACT_MARGIN`)."""
-        foot_contact = [False] * NUM_LEGS
-        elsewhere: list[tuple[float, float, float]] = []
-        foot_of_link = self._foot_of_link
-        for point in self._get_contacts():
-            if point[_CONTACT_NORMAL_FORCE] <= MIN_CONTACT_FORCE:
-                continue
-            leg = foot_of_link.get(point[_CONTACT_LINK_A])
-            if leg is None:
-                elsewhere.append(point[_CONTACT_POSITION_ON_A])
-            else:
-                foot_contact[leg] = True
+    def _contacts_elsewhere(
+        self,
+        points: list[tuple[float, float, float]],
+        com_pose: tuple[Any, Any],
+        joints: JointReadings,
+        foot_contact: list[bool],
+    ) -> bool:
+        """Whether contact ``points`` (world) on links other than a foot's are the body's:
+        a point within :data:`FOOT_CONTACT_MARGIN` of a foot's reach is that foot's contact
+        (set in ``foot_contact``), any other is the body touching the ground (``com_pose``:
+        PyBullet's base pose, ``joints`` the joint readings, to locate the feet)."""
+        q = joint_arrays(joints)[0]
+        base = body_origin_pose(com_pose, self._com_to_link)
+        feet = points_to_world(self.model.forward_kinematics(q), base[0:3], base[3:7])
         body_contact = False
-        if elsewhere:  # rare on most robots: only then are the feet located
-            q = joint_arrays(joints)[0]
-            base = body_origin_pose(com_pose, self._com_to_link)
-            feet = points_to_world(self.model.forward_kinematics(q), base[0:3], base[3:7])
-            for point in elsewhere:
-                distance = np.linalg.norm(feet - np.asarray(point), axis=1)
-                leg = int(np.argmin(distance))
-                if distance[leg] <= self._foot_reach[leg]:
-                    foot_contact[leg] = True
-                else:
-                    body_contact = True
-        return foot_contact, body_contact
+        for point in points:
+            distance = np.linalg.norm(feet - np.asarray(point), axis=1)
+            leg = int(np.argmin(distance))
+            if distance[leg] <= self._foot_reach[leg]:
+                foot_contact[leg] = True
+            else:
+                body_contact = True
+        return body_contact
