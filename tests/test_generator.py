@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -85,7 +86,9 @@ def test_unreachable_targets_are_flagged_not_clipped(a1):
     assert all(np.isfinite(s.q).all() for s in flags)
     # The kernel's count of failed legs (what the runner tests each tick) matches the flags.
     assert all(s.failed_legs == np.count_nonzero(~(s.reachable & s.within_limits)) for s in flags)
-    rebuilt = GaitSample(**{**vars(flags[-1]), "failed_legs": -1})
+    last = flags[-1]
+    values = {field.name: getattr(last, field.name) for field in dataclasses.fields(GaitSample)}
+    rebuilt = GaitSample(**{**values, "failed_legs": -1})
     assert rebuilt.failed_legs == flags[-1].failed_legs  # counted when not given
 
 
@@ -137,9 +140,13 @@ def test_a_tick_sample_is_a_complete_gait_sample_and_counts_its_substeps(a1):
     gen = GaitGenerator(a1, GaitParams(omega_sw=7.0 * np.pi, a=30.0))
     expected_substeps = gen.network.substeps_for(gen.dt, gen.prepared.cpg)
     sample = gen.step()
-    assert set(vars(sample)) == {field.name for field in dataclasses.fields(GaitSample)}
-    rebuilt = GaitSample(**vars(sample))
+    values = {field.name: getattr(sample, field.name) for field in dataclasses.fields(GaitSample)}
+    rebuilt = GaitSample(**values)
+    assert all(np.array_equal(getattr(rebuilt, name), value) for name, value in values.items())
     assert rebuilt.t == sample.t and np.array_equal(rebuilt.ok, sample.ok)
+    assert rebuilt.failed_legs == sample.failed_legs == 0
+    copied = pickle.loads(pickle.dumps(sample))  # a plain GaitSample, every value filled in
+    assert type(copied) is GaitSample and np.array_equal(copied.feet, sample.feet)
     assert gen.network.last_substeps == expected_substeps >= 1
     gen.network.last_substeps = -5
     gen.sample()

@@ -76,12 +76,12 @@ def kernel_inputs(model, count: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_tick(inputs: dict[str, np.ndarray], rows: slice, substeps: int, *, correct: bool):
-    """kernels.tick on the robots ``rows``: (z, out, flags) after the tick; checks the failed
-    legs it returns against the flags (a reduction over the parallel loop for large batches)."""
+    """kernels.tick on the robots ``rows``: (z, out) after the tick; checks the failed legs it
+    returns against the flags in ``out`` (a reduction over the parallel loop for large
+    batches)."""
     z = np.array(inputs["z"][rows])  # a copy: the kernel advances it in place
     n = len(z)
     out = np.empty((n, 4, kernels.OUT_COLUMNS))
-    flags = np.empty((n, 4, 2), dtype=bool)
     used, failed = kernels.tick(
         z,
         np.ascontiguousarray(inputs["cpg"][rows]),
@@ -96,11 +96,13 @@ def run_tick(inputs: dict[str, np.ndarray], rows: slice, substeps: int, *, corre
         substeps,
         True,
         out,
-        flags,
     )
     assert used == substeps
-    assert failed == np.count_nonzero(~(flags[..., 0] & flags[..., 1]))
-    return z, out, flags
+    reachable = out[..., kernels.OUT_RESIDUAL] < ik_kernels.REACH_TOLERANCE
+    within = out[..., kernels.OUT_WITHIN] != 0.0
+    assert set(np.unique(out[..., kernels.OUT_WITHIN])) <= {0.0, 1.0}
+    assert failed == np.count_nonzero(~(reachable & within))
+    return z, out
 
 
 def test_the_compiled_kernels_are_the_ones_in_use(a1):
@@ -125,12 +127,11 @@ def test_a_batch_gives_exactly_its_robots_run_one_by_one(a1, seed, correct):
     inputs = kernel_inputs(a1, count, seed)
     substeps = int(cpg_kernels.cpg_substeps(inputs["z"], inputs["cpg"], DT))
     assert substeps > 1  # random states: the radial bound asks for several substeps
-    z_batch, out_batch, flags_batch = run_tick(inputs, slice(None), substeps, correct=correct)
+    z_batch, out_batch = run_tick(inputs, slice(None), substeps, correct=correct)
     for robot in range(0, count, 7):
-        z, out, flags = run_tick(inputs, slice(robot, robot + 1), substeps, correct=correct)
+        z, out = run_tick(inputs, slice(robot, robot + 1), substeps, correct=correct)
         np.testing.assert_allclose(z_batch[robot], z[0], rtol=0, atol=1e-12)
         np.testing.assert_allclose(out_batch[robot], out[0], rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(flags_batch[robot], flags[0])
 
 
 def test_the_ik_reads_every_geometry_column_of_its_leg():

@@ -94,12 +94,13 @@ CORR_LEVEL = 0  # 3 columns: the z row of Ry(c_pitch) Rx(c_roll)
 CORR_DELTA = 3  # 12 columns: stride vector change (leg-major, xyz) [m]
 CORR_COLUMNS = 15
 
-# -- the output block of a tick: one (4, 8) block per robot ---------------------------------
+# -- the output block of a tick: one (4, 9) block per robot ---------------------------------
 OUT_PHASE = 0
 OUT_FEET = 1  # 3 columns [m]
 OUT_Q = 4  # 3 columns [rad]
-OUT_RESIDUAL = 7  # [m]
-OUT_COLUMNS = 8
+OUT_RESIDUAL = 7  # distance of the solved foot from its target [m]: reachable below REACH_TOLERANCE
+OUT_WITHIN = 8  # 1.0 where the angles are within the joint limits, else 0.0
+OUT_COLUMNS = 9
 
 
 @kernel(inline=True)
@@ -161,7 +162,7 @@ def _load_mapping(w, mapping, corr, first, count, levels, turns):  # pragma: no 
 
 
 def _tick(
-    z, cpg, mapping, amplitude, corr, levels, turns, geo, signs, dt, substeps, solve_ik, out, flags
+    z, cpg, mapping, amplitude, corr, levels, turns, geo, signs, dt, substeps, solve_ik, out
 ):  # pragma: no cover - compiled
     """One generator tick for N robots: CPG (RK4, ``substeps`` of dt / substeps), phases,
     mapping and, if ``solve_ik``, the closed-form IK.
@@ -175,8 +176,8 @@ def _tick(
         dt: step [s]; substeps >= 1, or -1 for the count the step needs (chosen for the whole
             batch, :func:`~gaitlab.core.cpg_kernels.substeps_for`), or 0 to step nothing
             (the targets at the current state).
-        out: (N, 4, OUT_COLUMNS) phase, feet, q, residual. flags: (N, 4, 2) bool within the
-            limits, reachable (residual < REACH_TOLERANCE).
+        out: (N, 4, OUT_COLUMNS) phase, feet and, with ``solve_ik``, q, residual and the
+            within-limits flag (one float array: one allocation and one argument per tick).
 
     Returns the substeps used and the number of legs, over all robots, whose solution is
     unreachable or outside the joint limits (0 without ``solve_ik``): a caller sees at once
@@ -222,12 +223,10 @@ def _tick(
                     for k in range(3):
                         out[n, leg, OUT_Q + k] = v[(LEG_Q + k) * B + b]
                     res = v[LEG_RESIDUAL * B + b]
+                    within = v[LEG_WITHIN * B + b]
                     out[n, leg, OUT_RESIDUAL] = res
-                    within = v[LEG_WITHIN * B + b] != 0.0
-                    reachable = res < REACH_TOLERANCE
-                    flags[n, leg, 0] = within
-                    flags[n, leg, 1] = reachable
-                    if not (within and reachable):
+                    out[n, leg, OUT_WITHIN] = within
+                    if not (within != 0.0 and res < REACH_TOLERANCE):
                         failed += 1  # a reduction in the parallel loop
     return substeps, failed
 
@@ -277,7 +276,6 @@ def _tick_signature(nb):  # type: ignore[no-untyped-def]
         t.int64,
         t.boolean,
         t.Array(t.float64, 3, "C"),
-        t.Array(t.boolean, 3, "C"),
     )
 
 
@@ -326,7 +324,6 @@ def tick(
     substeps: int,
     solve_ik: bool,
     out: np.ndarray,
-    flags: np.ndarray,
 ) -> tuple[int, int]:
     """:func:`generator_tick` on the kernel :func:`tick_kernel` picks for ``len(z)`` robots;
     returns the RK4 substeps used and the legs that failed (:func:`generator_tick`)."""
@@ -344,5 +341,4 @@ def tick(
         substeps,
         solve_ik,
         out,
-        flags,
     )

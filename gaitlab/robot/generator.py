@@ -21,6 +21,8 @@ loop, bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -43,8 +45,8 @@ __all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams", "pre
 _PHASE = (slice(None), slice(None), kernels.OUT_PHASE)
 _FEET = (slice(None), slice(None), slice(kernels.OUT_FEET, kernels.OUT_FEET + 3))
 _Q = (slice(None), slice(None), slice(kernels.OUT_Q, kernels.OUT_Q + 3))
-_WITHIN = (slice(None), slice(None), 0)
-_REACHABLE = (slice(None), slice(None), 1)
+_RESIDUAL = (slice(None), slice(None), kernels.OUT_RESIDUAL)
+_WITHIN = (slice(None), slice(None), kernels.OUT_WITHIN)
 
 DEFAULT_CONTROL_RATE = 300.0
 """Control rate of the paper's simulations [Hz]."""
@@ -104,6 +106,48 @@ def _sample(
             "reachable": reachable,
             "within_limits": within_limits,
             "failed_legs": failed_legs,
+        },
+    )
+
+
+class _KernelSample(GaitSample):
+    """The sample of a fused tick, on the kernel's output array: ``phase`` and ``q`` are views
+    of it made in the tick, ``feet`` and the two flags when first read (the runner reads neither
+    on a tick whose legs all succeeded, :attr:`GaitSample.failed_legs`; each view or
+    comparison costs a numpy call per tick). The flags equal the kernel's own tests.
+
+    Equal to, and pickled or copied as, the plain :class:`GaitSample` of the same values.
+    """
+
+    @functools.cached_property
+    def feet(self) -> np.ndarray:  # type: ignore[override]
+        """(N, 4, 3): commanded foot positions in the body frame [m]."""
+        return self.__dict__["_out"][_FEET]
+
+    @functools.cached_property
+    def reachable(self) -> np.ndarray:  # type: ignore[override]
+        """(N, 4): the IK reached the foot target."""
+        return self.__dict__["_out"][_RESIDUAL] < ik_kernels.REACH_TOLERANCE
+
+    @functools.cached_property
+    def within_limits(self) -> np.ndarray:  # type: ignore[override]
+        """(N, 4): the solution respects the URDF joint limits."""
+        return self.__dict__["_out"][_WITHIN] != 0.0
+
+    def __reduce__(self) -> tuple[type[GaitSample], tuple[object, ...]]:
+        return GaitSample, tuple(getattr(self, f.name) for f in dataclasses.fields(GaitSample))
+
+
+def _kernel_sample(t: float, out: np.ndarray, failed_legs: int) -> GaitSample:
+    """The :class:`_KernelSample` of a fused tick's output ``out`` (N, 4, OUT_COLUMNS)."""
+    return frozen_instance(
+        _KernelSample,
+        {
+            "t": t,
+            "phase": out[_PHASE],
+            "q": out[_Q],
+            "failed_legs": failed_legs,
+            "_out": out,
         },
     )
 
@@ -181,7 +225,6 @@ class GaitGenerator:
         self._correction: FootCorrection | None = None
         self._no_correction = np.zeros((self.num_robots, kernels.CORR_COLUMNS))
         self._out_shape = (self.num_robots, NUM_LEGS, kernels.OUT_COLUMNS)
-        self._flags_shape = (self.num_robots, NUM_LEGS, 2)
         self._correction_table = self._no_correction
         self._kernel = kernels.tick_kernel(self.num_robots)
         self._kernel_tables: tuple[object, ...] | None = None
@@ -357,27 +400,25 @@ class GaitGenerator:
         """The fused kernel: ``substeps`` RK4 substeps of the CPG over ``dt`` (-1: as many as
         the step needs, 0: none), then mapping, feedback correction and IK."""
         out = np.empty(self._out_shape)
-        flags = np.empty(self._flags_shape, dtype=bool)
         tables = self._kernel_tables
         if tables is None:  # the parameters, the amplitude or the correction changed
             tables = self._kernel_tables = self._build_kernel_tables()
         used, failed = self._kernel(
-            self._network.advance_state(), *tables, dt, substeps, self._fused_ik, out, flags
+            self._network.advance_state(), *tables, dt, substeps, self._fused_ik, out
         )
         if used:
             self._network.last_substeps = used
-        # Views by precomputed index tuples (an Ellipsis costs more to parse, per tick).
-        phase = out[_PHASE]
-        feet = out[_FEET]
         if self._fused_ik:
-            q = out[_Q]
-            within, reachable = flags[_WITHIN], flags[_REACHABLE]
+            sample = _kernel_sample(self._t, out, failed)
         else:
+            # Views by precomputed index tuples (an Ellipsis costs more to parse).
+            feet = out[_FEET]
             ik = self.model.ik.solve(feet, q_seed=self._q)
-            q, within, reachable = ik.q, ik.within_limits, ik.reachable
+            reachable, within = ik.reachable, ik.within_limits
             failed = _failed_legs(reachable, within)
-        self._q = q
-        return _sample(self._t, phase, feet, q, reachable, within, failed)
+            sample = _sample(self._t, out[_PHASE], feet, ik.q, reachable, within, failed)
+        self._q = sample.q
+        return sample
 
     def _build_kernel_tables(self) -> tuple[object, ...]:
         """The kernel's arguments between the state and ``dt``, as of now (rebuilt by the next
