@@ -57,7 +57,6 @@ from gaitlab.backends.pybullet_state import (
     compose,
     invert,
     joint_arrays,
-    joint_readings,
     points_to_world,
     turned_less_than,
 )
@@ -481,11 +480,11 @@ class PyBulletBackend(Backend):
         (:func:`~gaitlab.backends.pybullet_state.com_velocity_from_poses`), and is derived
         when read instead of queried.
 
-        One flat function, the contacts included: this runs after every physics step, whose
-        memory traffic has evicted this code and its objects from the caches, and there each
-        call and each intermediate container costs several times what it costs in a warm loop
-        (measured: the same work split over four helpers made the loop 7 to 9 us slower per
-        tick, a fifth of its overhead over bare stepping).
+        One flat function, the joint and contact conversions included: it runs right after a
+        physics step, whose memory traffic has evicted this code and its objects from the
+        caches, and there every call and every intermediate container costs several times what
+        it costs in a warm loop (measured: the helpers it replaced cost about 1.5 us a tick, of
+        the loop's 50 over bare stepping).
         """
         com_pose = self._get_base_pose()
         before = self._com_pose_before
@@ -494,7 +493,12 @@ class PyBulletBackend(Backend):
             com_velocity = self._get_base_velocity()
         # Only one physics step per tick makes this tick's pose the next one's "before".
         self._com_pose_before = com_pose if self.physics_substeps == 1 else None
-        joints = joint_readings(self._get_joint_states())
+        # A joint reading is (position, velocity, reaction forces (6), applied torque): 133
+        # objects for 12 joints, the reaction forces (never read) the larger part. Kept whole,
+        # they would be freed one tick later, after a physics step has evicted them from the
+        # caches (each a miss); dropped here, they are freed while still cached.
+        position, velocity, _, torque = zip(*self._get_joint_states(), strict=True)
+        joints = (position, velocity, torque)
         # Contacts between the robot and the plane that carry a load: a foot's, or another
         # link's (then located: see _contacts_elsewhere).
         foot_contact = [False] * NUM_LEGS

@@ -45,7 +45,6 @@ __all__ = [
     "invert",
     "JointReadings",
     "joint_arrays",
-    "joint_readings",
     "points_to_world",
     "turned_less_than",
 ]
@@ -210,24 +209,13 @@ def com_velocity_from_poses(
 
 JointReadings = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]
 """Angles [rad], rates [rad/s] and applied motor torques [N m] of the 12 leg joints in
-gaitlab's order: three tuples of 12 floats (:func:`joint_readings`)."""
-
-
-def joint_readings(joint_states: tuple[tuple[Any, ...], ...]) -> JointReadings:
-    """What a state keeps of a ``getJointStates`` reading of the 12 leg joints.
-
-    A reading is (position, velocity, reaction forces (6), applied motor torque) per joint: 133
-    objects, of which the reaction forces (never read) are the larger part. Kept whole, they
-    would be freed one tick later, after a physics step has evicted them from the caches (each
-    a miss); dropped here, in the tick, they are freed while still cached.
-    """
-    position, velocity, _, torque = zip(*joint_states, strict=True)
-    return position, velocity, torque
+gaitlab's order: three tuples of 12 floats, as the backend keeps them of a ``getJointStates``
+reading."""
 
 
 def joint_arrays(joints: JointReadings) -> np.ndarray:
     """(3, 4, 3) joint angles [rad], velocities [rad/s] and applied motor torques [N m] from
-    :func:`joint_readings`.
+    :data:`JointReadings`.
 
     One array, each (4, 3) block contiguous: ``q, qd, tau = joint_arrays(...)``.
     """
@@ -341,7 +329,7 @@ class PyBulletState(RobotState):
                 step of ``timestep`` [s] earlier (:func:`com_velocity_from_poses`), when read.
             foot_contact: 4 flags, feet touching the ground (converted when read).
             body_contact: another link touches the ground.
-            joints: the 12 leg joints (:func:`joint_readings`), converted when read.
+            joints: the 12 leg joints (:data:`JointReadings`), converted when read.
             legs: the leg geometry, for :func:`foot_velocities`.
         """
         # Not through the dataclass __init__: it would set the lazy fields, and costs as much
