@@ -116,7 +116,7 @@ class _KernelSample(GaitSample):
     on a tick whose legs all succeeded, :attr:`GaitSample.failed_legs`; each view or
     comparison costs a numpy call per tick). The flags equal the kernel's own tests.
 
-    Equal to, and pickled or copied as, the plain :class:`GaitSample` of the same values.
+    Pickled or copied as the plain :class:`GaitSample` of the same values.
     """
 
     @functools.cached_property
