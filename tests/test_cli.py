@@ -108,6 +108,16 @@ def test_bench_prints_json_with_the_required_keys(capsys):
     assert figures["startup_s"] > 0 and "jit_compile_s" not in figures  # no cold compile
 
 
+def test_the_simulation_bench_separates_the_loop_from_its_physics(capsys):
+    """sim_overhead_pct is the loop against the physics steps it ran (timed in the loop);
+    the bare steps are a second baseline; the robot still walks at the end."""
+    assert main(["bench", "--quick", "--only", "sim"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert 0 < figures["sim_physics_step_us"] < figures["sim_tick_us"]
+    assert figures["physics_step_us"] > 0 and figures["sim_overhead_pct"] > 0
+    assert "sim_overhead_vs_bare_pct" in figures and figures["sim_walking_at_end"] == 1
+
+
 def test_bench_stdout_is_the_json_object_alone(capsys, monkeypatch):
     """What a section prints (viser prints "Server stopped" when the UI bench's server stops)
     goes to stderr: ``gaitlab bench | jq`` must parse."""

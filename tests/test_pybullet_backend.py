@@ -601,3 +601,23 @@ def test_feet_slip_on_ice_not_on_ground(a1: RobotModel):
 
 def test_model_mass_is_the_urdf_total(a1: RobotModel):
     assert a1.mass == pytest.approx(12.458, abs=1e-3)  # pybullet_data a1.urdf: sum of links
+
+
+def test_physics_timing_for_benchmarks_counts_only_the_steps(sim: PyBulletBackend, a1: RobotModel):
+    """physics_timed times exactly the physics steps that step() runs inside the block, and
+    step_physics_only(undo=True) returns its steps' time and leaves the world as it was (the
+    benchmark's two baselines; saving and restoring the world cost more than a tenth of a
+    block and are not in either)."""
+    q = stance(a1, a1.nominal_body_height)
+    sim.reset(q, base_height=a1.nominal_body_height)
+    with sim.physics_timed() as physics:
+        for _ in range(5):
+            sim.step(q)
+    assert physics.steps == 5 * sim.physics_substeps and physics.seconds > 0.0
+    sim.step(q)  # outside the block: not counted
+    assert physics.steps == 5 * sim.physics_substeps
+    before = sim.step(q)
+    elapsed = sim.step_physics_only(20, undo=True)
+    assert elapsed > 0.0
+    after = sim.step(q)
+    assert after.t == pytest.approx(before.t + sim.dt)  # the bare steps were undone

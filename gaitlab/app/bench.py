@@ -142,11 +142,21 @@ SIM_BLOCK_TICKS = 150
 
 
 def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, float]:
-    """The full loop (runner + generator + PyBullet at 300 Hz) against bare ``stepSimulation``
-    on the same scene, in alternating blocks of :data:`SIM_BLOCK_TICKS` ticks (the bare steps
-    are undone, so the robot walks on): ``sim_overhead_pct`` is the median over the blocks of
-    (full - bare) / bare. Alternating keeps a shared machine's drift out of the comparison
-    (one long run of each gave 24-120 % on the same code)."""
+    """The full loop (runner + generator + PyBullet at 300 Hz) against PyBullet's own stepping,
+    in blocks of :data:`SIM_BLOCK_TICKS` ticks.
+
+    ``sim_overhead_pct`` is what the loop adds to the physics steps it runs: the median over
+    the blocks of (loop time - time in those steps) / time in those steps, each step timed in
+    the loop (:meth:`~gaitlab.backends.pybullet_backend.PyBulletBackend.physics_timed`).
+
+    ``sim_overhead_vs_bare_pct`` compares the loop with bare ``stepSimulation`` calls on the
+    same scene, alternating with the loop's blocks (the bare steps are undone, so the robot
+    walks on; alternating keeps a shared machine's drift out of the comparison). The bare
+    steps hold the last targets, and a robot held still steps about a tenth faster than a
+    walking one (contacts made and broken), so this figure also counts that difference.
+    Saving and restoring the world for the undo are timed out of both: they cost about
+    17 us a step and once made this figure look 10 points better than it was.
+    """
     from gaitlab.app.runner import Runner
     from gaitlab.backends.pybullet_backend import PyBulletBackend
 
@@ -154,26 +164,36 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
     blocks = max(2, round(seconds / (SIM_BLOCK_TICKS / 300.0)))
     clock = time.perf_counter
     full: list[float] = []
+    stepped: list[float] = []
     bare: list[float] = []
     with PyBulletBackend(model) as backend:
         runner = Runner(GaitGenerator(model, GaitParams()), backend)
         runner.run_for(1.5)  # stand up and start walking before timing
         for _ in range(blocks):
-            t0 = clock()
-            runner.run_for(SIM_BLOCK_TICKS * backend.dt)
-            full.append((clock() - t0) / SIM_BLOCK_TICKS)
-            t0 = clock()
-            backend.step_physics_only(SIM_BLOCK_TICKS, undo=True)
-            bare.append((clock() - t0) / SIM_BLOCK_TICKS)
+            with backend.physics_timed() as physics:
+                t0 = clock()
+                runner.run_for(SIM_BLOCK_TICKS * backend.dt)
+                full.append(clock() - t0)
+            stepped.append(physics.seconds)
+            bare.append(backend.step_physics_only(SIM_BLOCK_TICKS, undo=True))
         walking = runner.latest is not None and runner.latest.fall is None
-    tick, step = statistics.median(full), statistics.median(bare)
-    overhead = statistics.median(100.0 * (f - b) / b for f, b in zip(full, bare, strict=True))
+
+    def overhead(baseline: list[float]) -> float:
+        return statistics.median(100.0 * (f - b) / b for f, b in zip(full, baseline, strict=True))
+
+    def per_tick_us(values: list[float]) -> float:
+        return round(statistics.median(values) / SIM_BLOCK_TICKS * 1e6, 1)
+
+    tick = statistics.median(full) / SIM_BLOCK_TICKS
+    step = statistics.median(bare) / SIM_BLOCK_TICKS
     return {
         "sim_rtf": round(backend.dt / tick, 2),
         "physics_rtf": round(backend.dt / step, 2),
-        "sim_overhead_pct": round(overhead, 1),
-        "sim_tick_us": round(tick * 1e6, 1),
-        "physics_step_us": round(step * 1e6, 1),
+        "sim_overhead_pct": round(overhead(stepped), 1),
+        "sim_overhead_vs_bare_pct": round(overhead(bare), 1),
+        "sim_tick_us": per_tick_us(full),
+        "sim_physics_step_us": per_tick_us(stepped),
+        "physics_step_us": per_tick_us(bare),
         "sim_blocks_timed": blocks,
         "sim_walking_at_end": int(walking),
     }

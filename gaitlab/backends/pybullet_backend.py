@@ -36,6 +36,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +73,7 @@ __all__ = [
     "DEFAULT_GROUND_FRICTION",
     "DEFAULT_SERVO_RATE",
     "DEFAULT_VELOCITY_GAIN",
+    "PhysicsTime",
     "PyBulletBackend",
 ]
 
@@ -117,6 +121,16 @@ _CONTACT_POSITION_ON_A = 5  # index of positionOnA in a getContactPoints() tuple
 _CONTACT_NORMAL_FORCE = 9  # index of normalForce in a getContactPoints() tuple
 _INERTIAL_POSITION = 3  # index of the local inertial position in a getDynamicsInfo() tuple
 _INERTIAL_ORIENTATION = 4  # index of the local inertial orientation in a getDynamicsInfo() tuple
+
+
+@dataclass
+class PhysicsTime:
+    """Wall time spent in physics steps, as :meth:`PyBulletBackend.physics_timed` counts it."""
+
+    seconds: float = 0.0
+    """Total [s]."""
+    steps: int = 0
+    """Physics steps timed."""
 
 
 def _positive(name: str, value: float) -> float:
@@ -422,25 +436,54 @@ class PyBulletBackend(Backend):
             raise BackendError(f"PyBullet lost the simulation: {exc}") from exc
         return self._state
 
-    def step_physics_only(self, n: int, *, undo: bool = False) -> None:
-        """Run ``n`` bare physics steps with the current motor targets, reading nothing back.
+    def step_physics_only(self, n: int, *, undo: bool = False) -> float:
+        """Run ``n`` bare physics steps with the current motor targets, reading nothing back;
+        return the wall time of the steps alone [s].
 
         For benchmarks that compare raw PyBullet speed with :meth:`step`. Simulated time
         advances by ``n`` physics timesteps; :attr:`state` is not refreshed. ``undo``: put the
         world (and the time) back as it was afterwards, so that a benchmark can interleave bare
-        and full steps on one scene without the bare ones moving the robot.
+        and full steps on one scene without the bare ones moving the robot. Saving and
+        restoring the world are not in the time returned: they cost about 2.5 ms, a sixth of a
+        150-step block's stepping.
         """
         pb = self._live()
         saved = pb.saveState(physicsClientId=self._cid) if undo else None
         step = self._step_simulation
+        clock = time.perf_counter
+        start = clock()
         for _ in range(int(n)):
             step()
+        elapsed = clock() - start
         self._com_pose_before = None  # the last reading is no longer one step ago
         if saved is None:
             self._physics_steps += int(n)
         else:
             pb.restoreState(saved, physicsClientId=self._cid)
             pb.removeState(saved, physicsClientId=self._cid)
+        return elapsed
+
+    @contextlib.contextmanager
+    def physics_timed(self) -> Iterator[PhysicsTime]:
+        """For benchmarks: within the block, the physics steps that :meth:`step` runs are timed
+        one by one into the :class:`PhysicsTime` yielded (a clock call pair per step, about
+        0.2 us, which the timed loop carries), so that the loop's own work can be told from
+        PyBullet's on exactly the steps it ran."""
+        timer = PhysicsTime()
+        step = self._step_simulation
+        clock = time.perf_counter
+
+        def timed_step() -> None:
+            start = clock()
+            step()
+            timer.seconds += clock() - start
+            timer.steps += 1
+
+        self._step_simulation = timed_step
+        try:
+            yield timer
+        finally:
+            self._step_simulation = step
 
     def set_ground_friction(self, mu: float) -> None:
         """Set the foot-ground Coulomb friction coefficient [-] (takes effect at the next step)."""
