@@ -444,8 +444,8 @@ class PyBulletBackend(Backend):
         advances by ``n`` physics timesteps; :attr:`state` is not refreshed. ``undo``: put the
         world (and the time) back as it was afterwards, so that a benchmark can interleave bare
         and full steps on one scene without the bare ones moving the robot. Saving and
-        restoring the world are not in the time returned: they cost about 2.5 ms, a sixth of a
-        150-step block's stepping.
+        restoring the world are not in the time returned: they cost about 2.5 ms, a seventh of
+        a 150-step block's stepping.
         """
         pb = self._live()
         saved = pb.saveState(physicsClientId=self._cid) if undo else None
