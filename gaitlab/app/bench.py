@@ -155,8 +155,7 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
     steps hold the last targets, and a robot held still steps about a tenth faster than a
     walking one (contacts made and broken), so this figure also counts that difference.
     Saving and restoring the world for the undo are not timed: they cost about 17 us a step,
-    and when they were (before Dec 2026's fix) the loop looked 28-32 % over bare stepping
-    instead of 49-55 %.
+    and while they were, the loop looked 28-32 % over bare stepping instead of 49-55 %.
     """
     from gaitlab.app.runner import Runner
     from gaitlab.backends.pybullet_backend import PyBulletBackend
