@@ -76,13 +76,13 @@ def kernel_inputs(model, count: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_tick(inputs: dict[str, np.ndarray], rows: slice, substeps: int, *, correct: bool):
-    """kernels.tick on the robots ``rows``: (z, out) after the tick; checks the failed legs it
-    returns against the flags in ``out`` (a reduction over the parallel loop for large
-    batches)."""
+    """The generator's tick kernel on the robots ``rows``: (z, out) after the tick; checks the
+    failed legs it returns against the flags in ``out`` (a reduction over the parallel loop
+    for large batches)."""
     z = np.array(inputs["z"][rows])  # a copy: the kernel advances it in place
     n = len(z)
     out = np.empty((n, 4, kernels.OUT_COLUMNS))
-    used, failed = kernels.tick(
+    used, failed = kernels.tick_kernel(n)(
         z,
         np.ascontiguousarray(inputs["cpg"][rows]),
         np.ascontiguousarray(inputs["mapping"][rows]),

@@ -46,11 +46,11 @@ import numpy as np
 
 from gaitlab.backends.base import Backend, BackendError, RobotState
 from gaitlab.backends.pybullet_loading import (
-    console_captured,
+    check_meshes,
     import_pybullet,
-    mesh_problems,
-    pybullet_errors,
+    load_robot_body,
     robot_indices,
+    start_server,
 )
 from gaitlab.backends.pybullet_state import (
     JointReadings,
@@ -222,31 +222,13 @@ class PyBulletBackend(Backend):
         """(4, 3) torque cap of each joint motor [N m] (URDF limit, or the fallback)."""
         self.effort_limits.setflags(write=False)
 
-        problems = mesh_problems(model.urdf_path)
-        if problems:
-            more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
-            raise BackendError(
-                f"{model.urdf_path}: PyBullet cannot load the robot's meshes: "
-                + "; ".join(problems[:3])
-                + more
-                + f" (looked below {model.urdf_path.resolve().parent} and the directories "
-                "above it)"
-            )
+        check_meshes(model.urdf_path)
         pybullet, pybullet_data, bullet_client = import_pybullet()
         self._pb = pybullet
-        mode = pybullet.GUI if gui else pybullet.DIRECT
-        where = " with a GUI (one per process, needs a display)" if gui else ""
-        self.load_messages: tuple[str, ...] = ()
+        client, printed = start_server(pybullet, bullet_client, gui=gui)
+        self.load_messages: tuple[str, ...] = printed
         """What PyBullet printed while it started and loaded the robot (its b3Warning lines
         about the URDF, for instance), one string per line."""
-        try:
-            with console_captured() as printed:
-                client = bullet_client(connection_mode=mode)
-        except pybullet.error as exc:
-            raise BackendError(f"cannot start PyBullet{where}: {exc}") from exc
-        self.load_messages = tuple(printed)
-        if client._client < 0:
-            raise BackendError(f"cannot start PyBullet{where}")
         self._client: Any = client
         self._cid: int = client._client
         try:
@@ -276,24 +258,9 @@ class PyBulletBackend(Backend):
             self._plane = pb.loadURDF(str(plane_path), physicsClientId=cid)
         except pb.error as exc:
             raise BackendError(f"PyBullet cannot load the ground {plane_path}: {exc}") from exc
-        printed: list[str] = []
-        try:
-            with console_captured() as printed:
-                self._robot = pb.loadURDF(
-                    str(model.urdf_path),
-                    basePosition=(0.0, 0.0, 1.0),
-                    flags=pb.URDF_USE_INERTIA_FROM_FILE,
-                    physicsClientId=cid,
-                )
-        except pb.error as exc:
-            reason = pybullet_errors(printed)
-            raise BackendError(
-                f"{model.urdf_path}: PyBullet cannot load the URDF of {model.name}: {exc}"
-                + (f" ({reason})" if reason else "")
-            ) from exc
-        finally:
-            self.load_messages += tuple(printed)
-        robot = self._robot
+        robot, printed = load_robot_body(pb, cid, model)
+        self._robot = robot
+        self.load_messages += printed
 
         indices = robot_indices(pb, cid, robot, model)
         self._joint_indices = indices.joints
@@ -424,13 +391,9 @@ class PyBulletBackend(Backend):
             raise BackendError("call reset() before step()")
         try:
             self._set_motors(targets, *self._motor_settings)
-            substeps = self.physics_substeps
-            if substeps == 1:  # the usual case: no loop to set up
+            for _ in range(self.physics_substeps):
                 self._step_simulation()
-            else:
-                for _ in range(substeps):
-                    self._step_simulation()
-            self._physics_steps += substeps
+            self._physics_steps += self.physics_substeps
             self._state = self._read_state()
         except self._pb.error as exc:
             raise BackendError(f"PyBullet lost the simulation: {exc}") from exc
@@ -527,7 +490,7 @@ class PyBulletBackend(Backend):
         physics step, whose memory traffic has evicted this code and its objects from the
         caches, and there every call and every intermediate container costs several times what
         it costs in a warm loop (measured: the helpers it replaced cost about 1.5 us a tick, of
-        the loop's 50 over bare stepping).
+        the loop's 50 on top of its physics).
         """
         com_pose = self._get_base_pose()
         before = self._com_pose_before
@@ -545,19 +508,17 @@ class PyBulletBackend(Backend):
         # Contacts between the robot and the plane that carry a load: a foot's, or another
         # link's (then located: see _contacts_elsewhere).
         foot_contact = [False] * NUM_LEGS
-        elsewhere = None
+        elsewhere: list[tuple[float, float, float]] = []
         foot_of_link = self._foot_of_link
         for point in self._get_contacts():
             if point[_CONTACT_NORMAL_FORCE] > MIN_CONTACT_FORCE:
                 leg = foot_of_link.get(point[_CONTACT_LINK_A])
-                if leg is not None:
-                    foot_contact[leg] = True
-                elif elsewhere is None:
-                    elsewhere = [point[_CONTACT_POSITION_ON_A]]
-                else:
+                if leg is None:
                     elsewhere.append(point[_CONTACT_POSITION_ON_A])
+                else:
+                    foot_contact[leg] = True
         body_contact = False
-        if elsewhere is not None:  # rare on most robots
+        if elsewhere:  # rare on most robots
             body_contact = self._contacts_elsewhere(elsewhere, com_pose, joints, foot_contact)
         return PyBulletState.from_readings(
             t=self._physics_steps * self.physics_timestep,

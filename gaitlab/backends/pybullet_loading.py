@@ -35,11 +35,14 @@ if TYPE_CHECKING:
 __all__ = [
     "MESH_FORMATS",
     "RobotIndices",
+    "check_meshes",
     "console_captured",
     "import_pybullet",
+    "load_robot_body",
     "mesh_problems",
     "pybullet_errors",
     "robot_indices",
+    "start_server",
 ]
 
 _JOINT_NAME = 1  # index of jointName in a getJointInfo() tuple
@@ -127,6 +130,63 @@ def mesh_problems(urdf: Path) -> list[str]:
                 if not any((base / relative).is_file() for base in bases):
                     problems.append(f"'{name}' ({where}) not found")
     return problems
+
+
+def check_meshes(urdf: Path) -> None:
+    """Raise a BackendError naming the first meshes of ``urdf`` PyBullet would not load
+    (:func:`mesh_problems`)."""
+    problems = mesh_problems(urdf)
+    if problems:
+        more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
+        raise BackendError(
+            f"{urdf}: PyBullet cannot load the robot's meshes: "
+            + "; ".join(problems[:3])
+            + more
+            + f" (looked below {urdf.resolve().parent} and the directories above it)"
+        )
+
+
+def start_server(pb: Any, bullet_client: Any, *, gui: bool) -> tuple[Any, tuple[str, ...]]:
+    """A new PyBullet physics server (``bullet_client`` from :func:`import_pybullet`): headless
+    (DIRECT), or with PyBullet's window; and what PyBullet printed while it started.
+
+    Raises:
+        BackendError: PyBullet could not start one.
+    """
+    where = " with a GUI (one per process, needs a display)" if gui else ""
+    try:
+        with console_captured() as printed:
+            client = bullet_client(connection_mode=pb.GUI if gui else pb.DIRECT)
+    except pb.error as exc:
+        raise BackendError(f"cannot start PyBullet{where}: {exc}") from exc
+    if client._client < 0:
+        raise BackendError(f"cannot start PyBullet{where}")
+    return client, tuple(printed)
+
+
+def load_robot_body(pb: Any, cid: int, model: RobotModel) -> tuple[int, tuple[str, ...]]:
+    """Load ``model``'s URDF into PyBullet server ``cid`` with the URDF's inertias; return the
+    body's id and what PyBullet printed meanwhile.
+
+    Raises:
+        BackendError: PyBullet refused the URDF (its b3Error reason quoted).
+    """
+    printed: list[str] = []
+    try:
+        with console_captured() as printed:
+            robot = pb.loadURDF(
+                str(model.urdf_path),
+                basePosition=(0.0, 0.0, 1.0),
+                flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=cid,
+            )
+    except pb.error as exc:
+        reason = pybullet_errors(printed)
+        raise BackendError(
+            f"{model.urdf_path}: PyBullet cannot load the URDF of {model.name}: {exc}"
+            + (f" ({reason})" if reason else "")
+        ) from exc
+    return robot, tuple(printed)
 
 
 def import_pybullet() -> tuple[Any, Any, Any]:

@@ -121,8 +121,9 @@ class ClosedFormLegIK(LegIKSolver):
 
     @property
     def kernel_tables(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(geometry, signs)`` for :func:`gaitlab.core.kernels.tick`: the (4, IK_COLUMNS)
-        geometry and the (2, 4) knee and hip signs of the chosen knee branches; read-only."""
+        """``(geometry, signs)`` for :func:`gaitlab.core.kernels.generator_tick`: the
+        (4, IK_COLUMNS) geometry and the (2, 4) knee and hip signs of the chosen knee branches;
+        read-only."""
         return self._geometry, self._signs
 
     def _branch_signs(self, sigma: np.ndarray) -> np.ndarray:

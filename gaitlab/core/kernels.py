@@ -70,7 +70,7 @@ __all__ = [
     "PARALLEL_MIN_ROBOTS",
     "generator_tick",
     "map_feet",
-    "tick",
+    "tick_kernel",
 ]
 
 PARALLEL_MIN_ROBOTS = 128
@@ -308,37 +308,3 @@ def tick_kernel(num_robots: int) -> Any:
     if not _parallel_ready:
         _prepare_parallel()
     return generator_tick_parallel
-
-
-def tick(
-    z: np.ndarray,
-    cpg: np.ndarray,
-    mapping: np.ndarray,
-    amplitude: np.ndarray,
-    corr: np.ndarray,
-    levels: bool,
-    turns: bool,
-    geo: np.ndarray,
-    signs: np.ndarray,
-    dt: float,
-    substeps: int,
-    solve_ik: bool,
-    out: np.ndarray,
-) -> tuple[int, int]:
-    """:func:`generator_tick` on the kernel :func:`tick_kernel` picks for ``len(z)`` robots;
-    returns the RK4 substeps used and the legs that failed (:func:`generator_tick`)."""
-    return tick_kernel(len(z))(
-        z,
-        cpg,
-        mapping,
-        amplitude,
-        corr,
-        levels,
-        turns,
-        geo,
-        signs,
-        dt,
-        substeps,
-        solve_ik,
-        out,
-    )
