@@ -2,7 +2,7 @@
 
 The geometry of the four legs comes as one (4, :data:`IK_COLUMNS`) table built once per robot
 model; :func:`ik_block` solves the four legs of a block of robots (:mod:`gaitlab.core.block`)
-and is what the generator's fused tick (:mod:`gaitlab.core.kernels`) inlines; :func:`ik_solve`
+and is what the generator's fused tick (:mod:`gaitlab.core.kernels`) calls; :func:`ik_solve`
 solves a batch of targets for :meth:`ClosedFormLegIK.solve` through it, a block at a time.
 The formulas follow the numpy derivation; two pairs of angles are combined into one ``atan2``
 each (q0 and q1, see the comments), and atan2 and acos are :mod:`gaitlab.core.fastmath`'s,
