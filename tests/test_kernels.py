@@ -302,23 +302,26 @@ def test_foot_point_velocities_is_the_motion_of_the_foot_point(a1):
     radius = np.array([0.02, 0.025, 0.0, 0.03])
     rng = np.random.default_rng(3)
     eps = 1e-6
+    states = []
     for _ in range(5):
         q = rng.uniform(chains.lower, chains.upper)
         qd = rng.normal(0.0, 5.0, (4, 3))
         wxyz = rng.normal(size=4)
         wxyz /= np.linalg.norm(wxyz)
         base = np.concatenate([rng.normal(size=3), wxyz, rng.normal(size=3), rng.normal(size=3)])
-        joints = np.stack([q, qd, np.zeros((4, 3))])
-        got = np.empty((4, 3))
-        foot_point_velocities(
-            joints,
-            base,
-            np.ascontiguousarray(chains.joint_origins),
-            np.ascontiguousarray(chains.joint_axes),
-            np.ascontiguousarray(chains.foot_offset),
-            radius,
-            got,
-        )
+        states.append((np.stack([q, qd, np.zeros((4, 3))]), base))
+    batch = np.empty((5, 4, 3))  # the five states in one call
+    foot_point_velocities(
+        np.array([joints for joints, _ in states]),
+        np.array([base for _, base in states]),
+        np.ascontiguousarray(chains.joint_origins),
+        np.ascontiguousarray(chains.joint_axes),
+        np.ascontiguousarray(chains.foot_offset),
+        radius,
+        batch,
+    )
+    for (joints, base), got in zip(states, batch, strict=True):
+        q, qd, wxyz = joints[0], joints[1], base[3:7]
         # The point in the last joint's frame: the foot centre, lowered by the radius along
         # world z at this instant (the last frame's axes from FK of unit offsets).
         body = _rotation_wxyz(wxyz)

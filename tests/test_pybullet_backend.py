@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from gaitlab.backends.base import BackendError, RobotState
+from gaitlab.backends.base import BackendError, RobotState, measured_rows
 from gaitlab.core.params import GaitParams
 from gaitlab.robot.catalog import load_robot, resolve_robot
 from gaitlab.robot.generator import GaitGenerator
@@ -549,6 +549,15 @@ def test_lazily_converted_fields_equal_values_read_in_their_tick(a1: RobotModel)
         assert moved.base_pose_floats[:3] == (1.0, 2.0, 3.0)  # from the new arrays
         np.testing.assert_array_equal(replaced.q, eager[3]["q"])
         assert replaced.body_contact
+        # A recorded window converts in one pass: the same bits as each state's own values;
+        # with a copy among the states (no readings), one by one, the same values too.
+        for states, first in ((lazy, 0), ([replaced, *lazy[4:9]], 3)):
+            rows = measured_rows(states)
+            expected = eager[first : first + len(states)]
+            power = [(e["joint_torque"] * e["joint_velocity"]).ravel() for e in expected]
+            np.testing.assert_array_equal(rows.joint_power, power)
+            for name in ("foot_contact", "foot_velocity"):
+                np.testing.assert_array_equal(getattr(rows, name), [e[name] for e in expected])
         assert np.abs(np.array([e["foot_velocity"] for e in eager])).max() > 0.1  # feet moved
         assert any(e["foot_contact"].any() for e in eager) and not all(
             e["foot_contact"].all() for e in eager

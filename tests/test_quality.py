@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from gaitlab.app.quality import QualityRecorder
@@ -79,3 +80,44 @@ def test_report_quality_table_shows_measured_values_and_dashes_for_the_rest():
     assert trot["roll RMS [deg]"] == "0.3" and trot["foot slip [m/s]"] == "–"
     assert trot["duty factor"] == "0.55" and trot["fell |"] == "no |"
     assert lines[5].count("–") == len(header) - 1
+
+
+def test_the_window_holds_each_ticks_own_values_oldest_first_after_the_ring_wraps():
+    """The recorder keeps snapshots and converts them when measured: the window must equal
+    what each tick's state reported, in order, over the last `seconds` only."""
+    from gaitlab.backends.base import quat_to_rpy
+    from gaitlab.backends.pybullet_backend import PyBulletBackend
+
+    model = load_robot("a1")
+    with PyBulletBackend(model) as backend:
+        runner = Runner(GaitGenerator(model), backend, stand_up_time=0.3)
+        runner.run_for(1.0)  # stood up, stride ramped
+        recorder = QualityRecorder(300.0, seconds=0.6, mass=model.mass)
+        snaps = [runner.step() for _ in range(300)]  # 1 s: the 0.6 s ring wraps
+        for snap in snaps:
+            recorder.add(snap)
+        window = recorder.window()
+    kept = snaps[-180:]
+    states = [snap.state for snap in kept]
+    assert window is not None and np.array_equal(window.t, [snap.t for snap in kept])
+    assert np.array_equal(window.base_position, [state.base_position for state in states])
+    assert np.allclose(window.rpy, [quat_to_rpy(s.base_orientation) for s in states], atol=1e-15)
+    assert np.array_equal(window.phase, [snap.sample.phase[0] for snap in kept])
+    assert np.array_equal(window.amplitude, [snap.amplitude for snap in kept])
+    assert np.array_equal(window.foot_contact, [state.foot_contact for state in states])
+    assert np.array_equal(window.foot_velocity, [state.foot_velocity for state in states])
+    assert np.array_equal(window.joint_power, [state.joint_power for state in states])
+    assert window.foot_contact.any() and not window.foot_contact.all()  # a walking robot
+
+
+def test_rpy_of_many_quaternions_equals_rpy_of_each():
+    from gaitlab.backends.base import quat_to_rpy, quat_to_rpy_rows
+
+    rng = np.random.default_rng(3)
+    quats = rng.normal(size=(500, 4))
+    half = math.sqrt(0.5)
+    quats[:2] = [[half, 0.0, half, 0.0], [half, 0.0, -half, 0.0]]  # pitch +-90 deg
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    expected = np.array([quat_to_rpy(q) for q in quats])
+    assert np.allclose(quat_to_rpy_rows(quats), expected, rtol=0.0, atol=1e-15)
+    assert quat_to_rpy_rows(quats[:2])[:, 1] == pytest.approx([math.pi / 2, -math.pi / 2])

@@ -156,7 +156,13 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
     walking one (contacts made and broken), so this figure also counts that difference.
     Saving and restoring the world for the undo are not timed: they cost about 17 us a step,
     and while they were, the loop looked 28-32 % over bare stepping instead of 49-55 %.
+
+    ``episode_overhead_pct`` is the loop a tuning episode runs (:mod:`gaitlab.tune.episode`):
+    every tick's snapshot recorded for the gait-quality metrics
+    (:class:`~gaitlab.app.quality.QualityRecorder`) and the metrics measured at the end of
+    each block, against the physics steps it ran; ``episode_tick_us`` its time per tick.
     """
+    from gaitlab.app.quality import QualityRecorder
     from gaitlab.app.runner import Runner
     from gaitlab.backends.pybullet_backend import PyBulletBackend
 
@@ -166,9 +172,12 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
     full: list[float] = []
     stepped: list[float] = []
     bare: list[float] = []
+    episode: list[float] = []
+    episode_stepped: list[float] = []
     with PyBulletBackend(model) as backend:
         runner = Runner(GaitGenerator(model, GaitParams()), backend)
         runner.run_for(1.5)  # stand up and start walking before timing
+        rate = 1.0 / backend.dt
         for _ in range(blocks):
             with backend.physics_timed() as physics:
                 t0 = clock()
@@ -176,10 +185,18 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
                 full.append(clock() - t0)
             stepped.append(physics.seconds)
             bare.append(backend.step_physics_only(SIM_BLOCK_TICKS, undo=True))
+            with backend.physics_timed() as physics:
+                t0 = clock()
+                recorder = QualityRecorder(rate, seconds=SIM_BLOCK_TICKS / rate, mass=model.mass)
+                for _ in range(SIM_BLOCK_TICKS):
+                    recorder.add(runner.step())
+                measured = recorder.measure() is not None
+                episode.append(clock() - t0)
+            episode_stepped.append(physics.seconds)
         walking = runner.latest is not None and runner.latest.fall is None
 
-    def overhead(baseline: list[float]) -> float:
-        return statistics.median(100.0 * (f - b) / b for f, b in zip(full, baseline, strict=True))
+    def overhead(baseline: list[float], loop: list[float] = full) -> float:
+        return statistics.median(100.0 * (f - b) / b for f, b in zip(loop, baseline, strict=True))
 
     def per_tick_us(values: list[float]) -> float:
         return round(statistics.median(values) / SIM_BLOCK_TICKS * 1e6, 1)
@@ -194,8 +211,10 @@ def bench_simulation(model: RobotModel, *, quick: bool = False) -> dict[str, flo
         "sim_tick_us": per_tick_us(full),
         "sim_physics_step_us": per_tick_us(stepped),
         "physics_step_us": per_tick_us(bare),
+        "episode_overhead_pct": round(overhead(episode_stepped, episode), 1),
+        "episode_tick_us": per_tick_us(episode),
         "sim_blocks_timed": blocks,
-        "sim_walking_at_end": int(walking),
+        "sim_walking_at_end": int(walking and measured),
     }
 
 

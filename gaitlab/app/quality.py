@@ -1,18 +1,29 @@
 """Gait quality from the runner's snapshot stream: a sliding window of what was measured.
 
-:class:`QualityRecorder` keeps the last ``seconds`` of running ticks in preallocated ring
-buffers (no growth, no per-tick allocation beyond copying a few numbers) and turns them into
+:class:`QualityRecorder` keeps the last ``seconds`` of running ticks as references to their
+snapshots, in a ring of fixed length, and turns them into
 :class:`~gaitlab.core.metrics.GaitMetrics` on demand. Only ticks in which the gait runs at full
 stride count (after the stand-up and the stride ramp); a reset, a pause or a ramp starts the
 window afresh, so the figures always describe the gait in force.
+
+Why references, converted when measured: a tuning episode records every control tick and
+measures once, at its end. Converting each tick's state as it arrived (base state, attitude,
+contacts, foot velocities, joint power: the lazy fields of a simulated state) cost 50-60 us a
+tick, more than the rest of the control loop, because it ran right after a physics step, with
+the caches cold; the same conversions in one pass over the window cost about a third of that.
+A snapshot is immutable, so the values converted later are the tick's own.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from gaitlab.app.runner import RunMode, RunnerSnapshot
+from gaitlab.backends.base import measured_rows, quat_to_rpy_rows
 from gaitlab.core.metrics import GaitMetrics, MotionWindow, measure_quality
+from gaitlab.core.params import GaitParams
 
 __all__ = ["DEFAULT_WINDOW_S", "QualityRecorder"]
 
@@ -43,21 +54,13 @@ class QualityRecorder:
         n = max(2, int(round(seconds * rate)))
         self._n = n
         self._rate = rate
-        self._t = np.zeros(n)
-        self._pos = np.zeros((n, 3))
-        self._rpy = np.zeros((n, 3))
-        self._phase = np.zeros((n, 4))
-        self._amp = np.zeros(n)
-        self._contact = np.zeros((n, 4), dtype=bool) if has_contacts else None
-        self._foot_velocity = np.zeros((n, 4, 3))
-        self._joint_power = np.zeros((n, 12))
-        self._has_foot_velocity = np.zeros(n, dtype=bool)
-        self._has_power = np.zeros(n, dtype=bool)
+        self._snaps: list[Any] = [None] * n  # RunnerSnapshot once filled
+        self._has_contacts = has_contacts
         self._mass = mass
         self._count = 0
         self._head = 0
         self._last_tick = -1
-        self._params = None
+        self._params: GaitParams | None = None
         self._fell = False
 
     def clear(self) -> None:
@@ -76,25 +79,12 @@ class QualityRecorder:
             if not self._fell:
                 self.clear()
             return
-        if self._params is not None and snap.params != self._params:
+        params = self._params
+        if params is not None and snap.params is not params and snap.params != params:
             self.clear()  # a new gait: measure it, not a mix
         self._params = snap.params
         k = self._head
-        state = snap.state
-        self._t[k] = snap.t
-        self._pos[k] = state.base_position
-        self._rpy[k] = state.rpy
-        self._phase[k] = snap.sample.phase[0]
-        self._amp[k] = snap.amplitude
-        if self._contact is not None:
-            self._contact[k] = state.foot_contact
-        self._has_foot_velocity[k] = state.foot_velocity is not None
-        if state.foot_velocity is not None:
-            self._foot_velocity[k] = state.foot_velocity
-        power = state.joint_power
-        self._has_power[k] = power is not None
-        if power is not None:
-            self._joint_power[k] = power
+        self._snaps[k] = snap
         self._head = (k + 1) % self._n
         self._count = min(self._count + 1, self._n)
 
@@ -107,21 +97,21 @@ class QualityRecorder:
         """The recorded window, oldest first, or None if it is shorter than MIN_WINDOW_S."""
         if self._params is None or self._count < max(2, MIN_WINDOW_S * self._rate):
             return None
-        order = (np.arange(self._count) + (self._head - self._count)) % self._n
-        contact = None if self._contact is None else self._contact[order]
-        # A quantity is measured over the window only if every sample carries it.
-        foot_velocity = self._foot_velocity[order] if self._has_foot_velocity[order].all() else None
-        power = self._joint_power[order] if self._has_power[order].all() else None
+        first = self._head - self._count
+        snaps = [self._snaps[(first + i) % self._n] for i in range(self._count)]
+        states = [snap.state for snap in snaps]
+        pose = np.array([state.base_pose_floats for state in states])
+        measured = measured_rows(states)
         return MotionWindow(
-            t=self._t[order],
-            base_position=self._pos[order],
-            rpy=self._rpy[order],
-            phase=self._phase[order],
-            amplitude=self._amp[order],
+            t=np.array([snap.t for snap in snaps]),
+            base_position=pose[:, 0:3],
+            rpy=quat_to_rpy_rows(pose[:, 3:7]),
+            phase=np.array([snap.sample.phase[0] for snap in snaps]),
+            amplitude=np.array([snap.amplitude for snap in snaps]),
             params=self._params,
-            foot_contact=contact,
-            foot_velocity=foot_velocity,
-            joint_power=power,
+            foot_contact=measured.foot_contact if self._has_contacts else None,
+            foot_velocity=measured.foot_velocity,
+            joint_power=measured.joint_power,
             mass=self._mass,
             fell=self._fell,
         )

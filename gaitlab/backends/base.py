@@ -10,24 +10,28 @@ convention; the world frame is z up, the robot starts at the origin facing +x.
 
 from __future__ import annotations
 
-import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
 from gaitlab.errors import GaitlabError
+from gaitlab.frozen import lazy_attribute
 from gaitlab.robot.model import RobotModel
 
 __all__ = [
     "Backend",
     "BackendError",
     "BackendStatus",
+    "MeasuredRows",
     "RobotState",
+    "measured_rows",
     "quat_to_rpy",
+    "quat_to_rpy_rows",
     "rotation_matrix",
 ]
 
@@ -43,6 +47,16 @@ def quat_to_rpy(wxyz: np.ndarray) -> np.ndarray:
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
+
+
+def quat_to_rpy_rows(wxyz: np.ndarray) -> np.ndarray:
+    """(n, 3) roll, pitch, yaw [rad] of (n, 4) quaternions w, x, y, z: :func:`quat_to_rpy` of
+    each row, vectorised (for a recorded window of poses)."""
+    w, x, y, z = np.asarray(wxyz, dtype=float).T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=1)
 
 
 def rotation_matrix(wxyz: Sequence[float]) -> np.ndarray:
@@ -96,7 +110,7 @@ class RobotState:
     faults: tuple[str, ...] = ()
     """Active fault flags reported by the hardware (names), empty when all is well."""
 
-    @functools.cached_property
+    @lazy_attribute
     def base_pose_floats(self) -> tuple[float, ...]:
         """The base pose as 7 Python floats: ``base_position`` x, y, z [m], then
         ``base_orientation`` w, x, y, z.
@@ -118,6 +132,44 @@ class RobotState:
         if self.joint_torque is None or self.joint_velocity is None:
             return None
         return (self.joint_torque * self.joint_velocity).ravel()
+
+    @classmethod
+    def stack_measurements(cls, states: Sequence[RobotState]) -> MeasuredRows:
+        """What the gait-quality metrics read of ``states`` (a recorded window), one row per
+        state, converted one state at a time; a subclass whose states convert faster together
+        overrides it. Use :func:`measured_rows`, which picks the states' own class."""
+        return MeasuredRows(
+            foot_contact=np.array([state.foot_contact for state in states], dtype=bool),
+            foot_velocity=_rows([state.foot_velocity for state in states]),
+            joint_power=_rows([state.joint_power for state in states]),
+        )
+
+
+class MeasuredRows(NamedTuple):
+    """The per-tick measurements of a window of states (:func:`measured_rows`)."""
+
+    foot_contact: np.ndarray
+    """(n, 4) bool."""
+    foot_velocity: np.ndarray | None
+    """(n, 4, 3) [m/s], or None if a state does not measure it."""
+    joint_power: np.ndarray | None
+    """(n, 12) [W], or None if a state does not measure it."""
+
+
+def measured_rows(states: Sequence[RobotState]) -> MeasuredRows:
+    """:meth:`RobotState.stack_measurements` of ``states``, by their class when they share one
+    (a simulation's states convert in one pass), else one by one."""
+    kind = type(states[0]) if states else RobotState
+    if any(type(state) is not kind for state in states):
+        kind = RobotState
+    return kind.stack_measurements(states)
+
+
+def _rows(values: list[np.ndarray | None]) -> np.ndarray | None:
+    """The values stacked (one row per state), or None if any state lacks the quantity."""
+    if any(value is None for value in values):
+        return None
+    return np.array(values)
 
 
 @dataclass(frozen=True)

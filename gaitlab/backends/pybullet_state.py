@@ -17,7 +17,6 @@ foot velocities. Converting PyBullet's tuples to arrays cost more per tick than 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,11 +24,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gaitlab.backends.base import RobotState, rotation_matrix
+from gaitlab.backends.base import MeasuredRows, RobotState, rotation_matrix
 from gaitlab.core.leg_chains import LegChains
 from gaitlab.core.leg_velocity import foot_point_velocities
 from gaitlab.core.legs import JOINTS_PER_LEG, NUM_LEGS
-from gaitlab.frozen import frozen_instance
+from gaitlab.frozen import frozen_instance, lazy_attribute
 
 __all__ = [
     "LegTables",
@@ -250,16 +249,17 @@ class LegTables:
 
 
 def foot_velocities(joints: np.ndarray, base: np.ndarray, legs: LegTables) -> np.ndarray:
-    """(4, 3) world velocity of each foot's lowest point [m/s] (the contact point).
+    """(n, 4, 3) world velocity of each foot's lowest point [m/s] (the contact point) in ``n``
+    measured states.
 
-    From the measured motion: ``joints`` (3, 4, 3) of :func:`joint_arrays`, ``base`` (13,) of
-    :func:`body_origin_state`, and the leg chains
+    From the measured motion: ``joints`` (n, 3, 4, 3), each a :func:`joint_arrays`, ``base``
+    (n, 13), each a :func:`body_origin_state`, and the leg chains
     (:func:`~gaitlab.core.leg_velocity.foot_point_velocities`). The point belongs to the last link
     of the leg, so a rolling foot shows no slip even though its centre moves. PyBullet's own
     link velocities agree within the rounding of its single-precision link frames (1e-7 m/s,
     tests/test_pybullet_backend.py) but would cost a query every tick.
     """
-    velocity = np.empty((NUM_LEGS, 3))
+    velocity = np.empty((len(base), NUM_LEGS, 3))
     foot_point_velocities(
         joints, base, legs.origins, legs.axes, legs.foot_offset, legs.foot_radius, velocity
     )
@@ -348,11 +348,11 @@ class PyBulletState(RobotState):
             },
         )
 
-    @functools.cached_property
+    @lazy_attribute
     def _joints(self) -> np.ndarray:
         return joint_arrays(self.__dict__["_joints_read"])
 
-    @functools.cached_property
+    @lazy_attribute
     def _base(self) -> np.ndarray:
         """(13,) :func:`body_origin_state`."""
         com_pose, com_velocity, link_in_com, before, timestep = self.__dict__["_base_readings"]
@@ -360,50 +360,70 @@ class PyBulletState(RobotState):
             com_velocity = com_velocity_from_poses(before, com_pose, timestep)
         return np.array(body_origin_state(com_pose, com_velocity, link_in_com))
 
-    @functools.cached_property
+    @lazy_attribute
     def q(self) -> np.ndarray:  # type: ignore[override]
         """(4, 3) measured joint angles [rad]."""
         return self._joints[0]
 
-    @functools.cached_property
+    @lazy_attribute
     def joint_velocity(self) -> np.ndarray | None:  # type: ignore[override]
         """(4, 3) measured joint velocities [rad/s]."""
         return self._joints[1]
 
-    @functools.cached_property
+    @lazy_attribute
     def joint_torque(self) -> np.ndarray | None:  # type: ignore[override]
         """(4, 3) joint torques the motors applied [N m]."""
         return self._joints[2]
 
-    @functools.cached_property
+    @lazy_attribute
     def base_position(self) -> np.ndarray:  # type: ignore[override]
         """(3,) base (body link) origin in the world frame [m]."""
         return self._base[0:3]
 
-    @functools.cached_property
+    @lazy_attribute
     def base_orientation(self) -> np.ndarray:  # type: ignore[override]
         """(4,) base orientation, quaternion w, x, y, z (world from body)."""
         return self._base[3:7]
 
-    @functools.cached_property
+    @lazy_attribute
     def base_linear_velocity(self) -> np.ndarray:  # type: ignore[override]
         """(3,) base velocity in the world frame [m/s]."""
         return self._base[7:10]
 
-    @functools.cached_property
+    @lazy_attribute
     def base_angular_velocity(self) -> np.ndarray:  # type: ignore[override]
         """(3,) base angular velocity in the world frame [rad/s]."""
         return self._base[10:13]
 
-    @functools.cached_property
+    @lazy_attribute
     def foot_contact(self) -> np.ndarray:  # type: ignore[override]
         """(4,) True where the foot touches the ground."""
         return np.array(self.__dict__["_foot_contact"], dtype=bool)
 
-    @functools.cached_property
+    @lazy_attribute
     def foot_velocity(self) -> np.ndarray | None:  # type: ignore[override]
         """(4, 3) velocity of each foot's lowest point in the world frame [m/s]."""
-        return foot_velocities(self._joints, self._base, self.__dict__["_legs"])
+        return foot_velocities(self._joints[None], self._base[None], self.__dict__["_legs"])[0]
+
+    @classmethod
+    def stack_measurements(cls, states: Sequence[RobotState]) -> MeasuredRows:
+        """The measurements of many states in one pass: the joint readings of all of them in
+        one array, the foot velocities in one kernel call (equal, bit for bit, to each state's
+        own). States not built from readings, or of two robots, are converted one by one."""
+        legs = states[0].__dict__.get("_legs") if states else None
+        if legs is None or any(
+            type(state) is not cls or state.__dict__.get("_legs") is not legs for state in states
+        ):
+            return super().stack_measurements(states)
+        n = len(states)
+        joints = np.array([state.__dict__["_joints_read"] for state in states])
+        joints = joints.reshape(n, 3, NUM_LEGS, JOINTS_PER_LEG)
+        base = np.array([state._base for state in states])  # type: ignore[attr-defined]
+        return MeasuredRows(
+            foot_contact=np.array([state.__dict__["_foot_contact"] for state in states], bool),
+            foot_velocity=foot_velocities(joints, base, legs),
+            joint_power=(joints[:, 2] * joints[:, 1]).reshape(n, NUM_LEGS * JOINTS_PER_LEG),
+        )
 
     def __reduce__(self) -> tuple[type[RobotState], tuple[Any, ...]]:
         # Pickle and copy as the plain state, values converted.

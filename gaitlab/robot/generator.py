@@ -22,7 +22,6 @@ loop, bit for bit.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -37,7 +36,7 @@ from gaitlab.core.legs import NUM_LEGS
 from gaitlab.core.params import GaitParams
 from gaitlab.core.trajectory import FootTrajectory
 from gaitlab.errors import ParameterError
-from gaitlab.frozen import frozen_instance
+from gaitlab.frozen import frozen_instance, lazy_attribute
 from gaitlab.robot.model import RobotModel
 
 __all__ = ["CyclePreview", "GaitGenerator", "GaitSample", "PreparedParams", "preview_cycle"]
@@ -119,17 +118,17 @@ class _KernelSample(GaitSample):
     Pickled or copied as the plain :class:`GaitSample` of the same values.
     """
 
-    @functools.cached_property
+    @lazy_attribute
     def feet(self) -> np.ndarray:  # type: ignore[override]
         """(N, 4, 3): commanded foot positions in the body frame [m]."""
         return self.__dict__["_out"][_FEET]
 
-    @functools.cached_property
+    @lazy_attribute
     def reachable(self) -> np.ndarray:  # type: ignore[override]
         """(N, 4): the IK reached the foot target."""
         return self.__dict__["_out"][_RESIDUAL] < ik_kernels.REACH_TOLERANCE
 
-    @functools.cached_property
+    @lazy_attribute
     def within_limits(self) -> np.ndarray:  # type: ignore[override]
         """(N, 4): the solution respects the URDF joint limits."""
         return self.__dict__["_out"][_WITHIN] != 0.0
