@@ -464,3 +464,30 @@ def test_the_tune_command_is_listed_with_its_options(capsys):
         assert option in text
     for name in OBJECTIVES:
         assert name in text
+
+
+def test_a_worker_freezes_its_heap_after_its_first_episode():
+    """An episode keeps every tick's snapshot until it is measured; in a worker process the
+    heap built by the first episode (numba, PyBullet, the model) is then frozen, so that the
+    full collections this growth triggers do not walk it (a worker is a process of its own:
+    this runs in one)."""
+    script = """
+import gc
+from gaitlab.robot.presets import PresetLibrary
+from gaitlab.tune.episode import EpisodeJob, episode_conditions, evaluate_job
+
+job = EpisodeJob("a1", PresetLibrary().load("trot").params, 0.6, episode_conditions(0, 1)[0])
+before = gc.get_freeze_count()
+first = evaluate_job(job)
+frozen = gc.get_freeze_count()
+second = evaluate_job(job)
+print(before, frozen, gc.get_freeze_count(), first.metrics == second.metrics)
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    before, frozen, later, same = done.stdout.split()
+    assert int(before) == 0 and int(frozen) > 50_000
+    assert int(later) <= int(frozen)  # once: frozen objects may still be freed, none added
+    assert same == "True"  # the frozen worker measures the same episode alike

@@ -40,6 +40,7 @@ from gaitlab.core.legs import LEG_NAMES
 from gaitlab.core.metrics import GaitMetrics
 from gaitlab.core.params import GaitParams
 from gaitlab.errors import GaitlabError
+from gaitlab.realtime import freeze_heap
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.model import RobotModel
 
@@ -233,6 +234,8 @@ class BackendCache:
 
 _worker_cache = BackendCache()
 """This worker process's backends (worker processes only)."""
+_heap_frozen = False
+"""This worker process's heap was frozen (:func:`evaluate_job`)."""
 _stop_event: Any = None
 """The pool's stop event (a multiprocessing Event), set by :func:`init_local_worker`."""
 
@@ -260,6 +263,17 @@ def _stop_requested() -> bool:
 
 
 def evaluate_job(job: EpisodeJob) -> EpisodeResult:
-    """Run ``job`` in this worker process, on its reused PyBullet backend."""
+    """Run ``job`` in this worker process, on its reused PyBullet backend.
+
+    After the worker's first episode its heap (numba, PyBullet, the robot model: about 160,000
+    objects) is frozen out of the garbage collector's reach (:func:`~gaitlab.realtime.freeze_heap`):
+    an episode keeps every tick's snapshot until it is measured, and the full collections that
+    growth triggers walked that whole heap, 65 ms each (measured: about 2 % of the episodes'
+    time)."""
+    global _heap_frozen
     quiet_logs()
-    return _worker_cache.run(job, should_stop=_stop_requested)
+    result = _worker_cache.run(job, should_stop=_stop_requested)
+    if not _heap_frozen:
+        _heap_frozen = True
+        freeze_heap()
+    return result
