@@ -84,29 +84,43 @@ def test_report_quality_table_shows_measured_values_and_dashes_for_the_rest():
 
 def test_the_window_holds_each_ticks_own_values_oldest_first_after_the_ring_wraps():
     """The recorder keeps snapshots and converts them when measured: the window must equal
-    what each tick's state reported, in order, over the last `seconds` only."""
+    what each tick reported when it ran (copied then, as the recorder once did), in order,
+    over the last `seconds` only."""
     from gaitlab.backends.base import quat_to_rpy
     from gaitlab.backends.pybullet_backend import PyBulletBackend
 
+    def at_tick(snap):
+        state = snap.state
+        return {
+            "t": snap.t,
+            "base_position": state.base_position.copy(),
+            "rpy": quat_to_rpy(state.base_orientation),
+            "phase": snap.sample.phase[0].copy(),
+            "amplitude": snap.amplitude,
+            "foot_contact": state.foot_contact.copy(),
+            "foot_velocity": state.foot_velocity.copy(),
+            "joint_power": state.joint_power.copy(),
+        }
+
     model = load_robot("a1")
+    recorder = QualityRecorder(300.0, seconds=0.6, mass=model.mass)
     with PyBulletBackend(model) as backend:
         runner = Runner(GaitGenerator(model), backend, stand_up_time=0.3)
         runner.run_for(1.0)  # stood up, stride ramped
-        recorder = QualityRecorder(300.0, seconds=0.6, mass=model.mass)
-        snaps = [runner.step() for _ in range(300)]  # 1 s: the 0.6 s ring wraps
-        for snap in snaps:
+        ticks = []
+        for _ in range(300):  # 1 s: the 0.6 s ring wraps
+            snap = runner.step()
             recorder.add(snap)
+            ticks.append(at_tick(snap))
         window = recorder.window()
-    kept = snaps[-180:]
-    states = [snap.state for snap in kept]
-    assert window is not None and np.array_equal(window.t, [snap.t for snap in kept])
-    assert np.array_equal(window.base_position, [state.base_position for state in states])
-    assert np.allclose(window.rpy, [quat_to_rpy(s.base_orientation) for s in states], atol=1e-15)
-    assert np.array_equal(window.phase, [snap.sample.phase[0] for snap in kept])
-    assert np.array_equal(window.amplitude, [snap.amplitude for snap in kept])
-    assert np.array_equal(window.foot_contact, [state.foot_contact for state in states])
-    assert np.array_equal(window.foot_velocity, [state.foot_velocity for state in states])
-    assert np.array_equal(window.joint_power, [state.joint_power for state in states])
+    kept = ticks[-180:]
+    assert window is not None and len(window.t) == len(kept)
+    for name in kept[0]:
+        values = [tick[name] for tick in kept]
+        if name == "rpy":  # vectorised: to the last bit or so
+            np.testing.assert_allclose(window.rpy, values, rtol=0, atol=1e-15)
+        else:
+            np.testing.assert_array_equal(getattr(window, name), values, err_msg=name)
     assert window.foot_contact.any() and not window.foot_contact.all()  # a walking robot
 
 
