@@ -10,7 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from gaitlab.app.experiments import BALANCE_GAINS, record
+from gaitlab.app.experiments import BALANCE_GAINS
+from gaitlab.app.recording import record
 from gaitlab.app.runner import RunMode, Runner
 from gaitlab.backends.kinematic import KinematicBackend
 from gaitlab.backends.pybullet_backend import PyBulletBackend

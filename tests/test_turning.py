@@ -216,7 +216,7 @@ def test_a1_in_pybullet_turns_on_the_commanded_radius(d: int, r: float) -> None:
     second, has the commanded radius within 5 % (it was 14 % and 25 % too wide with one stride
     length for every leg), and the heading turns the way d says."""
     pytest.importorskip("pybullet")
-    from gaitlab.app.experiments import record
+    from gaitlab.app.recording import record
     from gaitlab.backends.pybullet_backend import PyBulletBackend
     from gaitlab.robot.catalog import load_robot
     from gaitlab.robot.presets import PresetLibrary
