@@ -139,6 +139,45 @@ def test_page_loads_the_robot_is_drawn_and_the_status_line_is_in_view(app, page,
     assert box_input(page, app.panel.boxes["stride_length"]).input_value() == repr(0.06)
 
 
+PLOT_VIEWS = """() => Object.values((window.__viserTestpoints || {}).uplots || {})
+.map(({chart}) => {
+  const xs = chart.data[0];
+  return {title: chart.root.querySelector(".u-title")?.textContent || "",
+          view: [chart.scales.x.min, chart.scales.x.max], data: [xs[0], xs[xs.length - 1]]};
+})"""
+"""Script: each uPlot chart's title, x view and x data range (viser's own test hook)."""
+
+
+def test_plots_on_a_tab_opened_later_show_their_newest_data(app, page):
+    """The Status tab's plots get new data while the tab is not in view; opened later they must
+    show it. viser 1.1 keeps a sliding plot's view relative to its data, and with the browser
+    busy drawing the robot, a plot not drawn meanwhile showed a stale one-second window beside
+    its data for good (gaitlab.app.web.plots; this test failed that way before the fix)."""
+    app.resume_rendering()
+    try:
+        with meshes_shown(app):  # a busy browser: without the meshes the old plots were fine
+            page.reload()  # a fresh page, on its first tab: the Status plots not drawn yet
+            page.get_by_role("tab", name="Status").wait_for()
+            wait_for(lambda: app.panel is not None, what="the page's own parameter widgets")
+            frames = app.frames
+            wait_for(lambda: app.frames > frames + 300, what="frames, the Status tab hidden")
+            open_tab(page, "Status")
+
+            def leg_plots_in_view():
+                views = [v for v in page.evaluate(PLOT_VIEWS) if "per leg" in v["title"]]
+                return len(views) == 2 and all(
+                    v["view"][0] <= v["data"][0] + 0.1
+                    and v["data"][1] <= v["view"][1] + 0.1
+                    and v["data"][1] - v["data"][0] > 1.0
+                    for v in views
+                )
+
+            wait_for(leg_plots_in_view, what="the leg plots showing their data")
+    finally:
+        app.pause_rendering()
+        open_tab(page, "Gait")
+
+
 TYPED_JUNK = (
     ("omega_sw", "1e9", "outside the allowed range"),
     ("stride_length", "0.1.2", "is not a number"),

@@ -356,11 +356,13 @@ def test_plots_start_afresh_on_reset_and_on_a_gait_switch(app):
         assert np.isnan(app.plots.phase_plot.data[1]).all() and len(t) == 2  # empty at once
         assert wait_for(lambda: len(app.control.history()[0]) > 30, timeout=20.0)
         assert wait_for(lambda: not np.isnan(app.plots.phase_plot.data[1]).all(), timeout=20.0)
-        t = app.plots.phase_plot.data[0]
-        assert t[0] >= 0.0 and t[-1] <= app.control.latest.t  # the new run only, status time
+        oldest, newest = app.plots.span
+        assert oldest >= 0.0 and newest <= app.control.latest.t  # the new run only, status time
+        ago = app.plots.phase_plot.data[0]  # a strip chart: seconds before the newest tick
+        assert ago[-1] == 0.0 and ago[0] == pytest.approx(oldest - newest)
         switched = app.control.latest.t
         edit(app, "gait", "walk")
-        assert wait_for(lambda: app.plots.phase_plot.data[0][0] >= switched, timeout=20.0)
+        assert wait_for(lambda: (app.plots.span or (-1.0,))[0] >= switched, timeout=20.0)
     finally:
         ws.close()
 

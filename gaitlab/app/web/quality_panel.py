@@ -17,6 +17,7 @@ import viser
 
 from gaitlab.app.quality import QualityRecorder
 from gaitlab.app.runner import RunnerSnapshot
+from gaitlab.app.web.plots import strip_chart_x
 from gaitlab.core.metrics import GaitMetrics
 
 __all__ = ["QualityPanel"]
@@ -54,6 +55,10 @@ def describe(m: GaitMetrics) -> str:
     return "\n".join(lines)
 
 
+_EMPTY = (np.array([-1e-3, 0.0]), np.full(2, np.nan), np.full(2, np.nan))
+"""An empty plot (uPlot needs two x values)."""
+
+
 class QualityPanel:
     """The Quality tab's widgets; build it inside the tab's context."""
 
@@ -70,24 +75,24 @@ class QualityPanel:
         points = int(PLOT_SECONDS * 5) + 1
         self._history: collections.deque[tuple[float, ...]] = collections.deque(maxlen=points)
         self._speed_plot = gui.add_uplot(
-            data=(np.zeros(2), np.zeros(2), np.zeros(2)),
+            data=_EMPTY,
             series=(
-                {"label": "t [s]"},
+                {"label": "t - now [s]"},
                 {"label": "measured [m/s]", "stroke": "#2a7de1", "width": 2},
                 {"label": "commanded [m/s]", "stroke": "#888888", "width": 1.5, "dash": [6, 4]},
             ),
-            scales={"x": {"time": False, "auto": True}, "y": {"auto": True}},
+            scales={"x": strip_chart_x(PLOT_SECONDS), "y": {"auto": True}},
             title="Forward speed, measured against commanded",
             aspect=2.0,
         )
         self._attitude_plot = gui.add_uplot(
-            data=(np.zeros(2), np.zeros(2), np.zeros(2)),
+            data=_EMPTY,
             series=(
-                {"label": "t [s]"},
+                {"label": "t - now [s]"},
                 {"label": "roll [°]", "stroke": "#e6503c", "width": 1.5},
                 {"label": "pitch [°]", "stroke": "#5abe5a", "width": 1.5},
             ),
-            scales={"x": {"time": False, "auto": True}, "y": {"auto": True}},
+            scales={"x": strip_chart_x(PLOT_SECONDS), "y": {"auto": True}},
             title="Body roll and pitch",
             aspect=2.0,
         )
@@ -115,5 +120,6 @@ class QualityPanel:
         if len(self._history) < 2:
             return
         h = np.array(self._history)
-        self._speed_plot.data = (h[:, 0], h[:, 1], h[:, 2])
-        self._attitude_plot.data = (h[:, 0], h[:, 3], h[:, 4])
+        ago = h[:, 0] - h[-1, 0]  # a strip chart (gaitlab.app.web.plots: why)
+        self._speed_plot.data = (ago, h[:, 1], h[:, 2])
+        self._attitude_plot.data = (ago, h[:, 3], h[:, 4])
