@@ -10,8 +10,11 @@ Why references, converted when measured: a tuning episode records every control 
 measures once, at its end. Converting each tick's state as it arrived (base state, attitude,
 contacts, foot velocities, joint power: the lazy fields of a simulated state) cost 50-60 us a
 tick, more than the rest of the control loop, because it ran right after a physics step, with
-the caches cold; the same conversions in one pass over the window cost about a third of that.
-A snapshot is immutable, so the values converted later are the tick's own.
+the caches cold; in one pass over the window (the simulation's readings stacked, the foot
+velocities in one kernel call: :func:`~gaitlab.backends.base.measured_rows`) they cost about
+10 us a tick. A snapshot is immutable, so the values converted later are the tick's own. The
+price is memory: a window holds its snapshots (a few kB each; a tuning episode's window is the
+whole episode).
 """
 
 from __future__ import annotations
