@@ -222,7 +222,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from gaitlab.app.experiments import run_experiment, summarize
+    from gaitlab.app.experiments import run_experiment
+    from gaitlab.app.report import summarize
     from gaitlab.backends.pybullet_backend import DEFAULT_GROUND_FRICTION, PyBulletBackend
     from gaitlab.robot.catalog import load_robot
 

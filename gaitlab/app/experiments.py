@@ -18,7 +18,6 @@ says so under "feedback" and every run's schedule lists the gains.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -39,6 +38,7 @@ from gaitlab.app.recording import (
     record,
     vertical_settle_time,
 )
+from gaitlab.app.report import json_default, write_report
 from gaitlab.atomicfile import atomic_write_text
 from gaitlab.core.feedback import commanded_yaw_rate
 from gaitlab.core.params import SPEC_BY_NAME, GaitParams
@@ -47,7 +47,7 @@ from gaitlab.robot.generator import GaitGenerator
 from gaitlab.robot.model import RobotModel
 from gaitlab.robot.presets import PresetLibrary
 
-__all__ = ["BALANCE_GAINS", "EXPERIMENTS", "run_experiment", "summarize"]
+__all__ = ["BALANCE_GAINS", "EXPERIMENTS", "run_experiment"]
 
 BALANCE_GAINS: dict[str, float] = {
     "posture_gain": 0.25,
@@ -460,43 +460,7 @@ def run_experiment(
         },
         "results": results if name == "all" else results[name],
     }
-    atomic_write_text(out / "metrics.json", json.dumps(doc, indent=2, default=_json_default) + "\n")
+    atomic_write_text(out / "metrics.json", json.dumps(doc, indent=2, default=json_default) + "\n")
     if name == "all":
-        from gaitlab.app.report import write_report
-
         write_report(out, doc)
     return doc
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if dataclasses.is_dataclass(obj):
-        return dataclasses.asdict(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def summarize(name: str, doc: dict[str, Any]) -> str:
-    """A few lines for the terminal."""
-    results = doc["results"] if name == "all" else {name: doc["results"]}
-    lines = [
-        f"{doc['robot']}, {doc['control_rate_hz']:.0f} Hz, backend {doc['backend'].get('name')}, "
-        f"feedback {doc['feedback']['balance']}"
-    ]
-    for exp, result in results.items():
-        lines.append(
-            f"{exp}: {json.dumps(_without_quality(result['metrics']), default=_json_default)}"
-        )
-    lines.append("gait-quality metrics of every run: metrics.json ('quality')")
-    return "\n".join(lines)
-
-
-def _without_quality(metrics: Any) -> Any:
-    """The metrics less the bulky per-run 'quality' dicts (they are in metrics.json)."""
-    if isinstance(metrics, dict):
-        return {k: _without_quality(v) for k, v in metrics.items() if k != "quality"}
-    if isinstance(metrics, list):
-        return [_without_quality(v) for v in metrics]
-    return metrics

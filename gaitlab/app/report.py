@@ -1,14 +1,19 @@
-"""``report.md`` of ``gaitlab experiment all``: our measurements beside the paper's figures."""
+"""What ``gaitlab experiment`` reports: ``report.md`` of ``experiment all`` (our measurements
+beside the paper's figures) and the few lines printed in the terminal."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gaitlab.atomicfile import atomic_write_text
 
-__all__ = ["write_report"]
+__all__ = ["json_default", "summarize", "write_report"]
 
 _WHY_DIFFERENT = """\
 **Why the numbers differ from the paper.** The paper's robot (Voltbro / MSU) is not available;
@@ -201,3 +206,38 @@ def write_report(out: Path, doc: dict[str, Any]) -> Path:
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines))
     return path
+
+
+def json_default(obj: Any) -> Any:
+    """``json.dumps``' ``default`` for metrics: numpy scalars and dataclasses."""
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def summarize(name: str, doc: dict[str, Any]) -> str:
+    """A few lines for the terminal about ``doc``, the metrics.json of experiment ``name``."""
+    results = doc["results"] if name == "all" else {name: doc["results"]}
+    lines = [
+        f"{doc['robot']}, {doc['control_rate_hz']:.0f} Hz, backend {doc['backend'].get('name')}, "
+        f"feedback {doc['feedback']['balance']}"
+    ]
+    for exp, result in results.items():
+        lines.append(
+            f"{exp}: {json.dumps(_without_quality(result['metrics']), default=json_default)}"
+        )
+    lines.append("gait-quality metrics of every run: metrics.json ('quality')")
+    return "\n".join(lines)
+
+
+def _without_quality(metrics: Any) -> Any:
+    """The metrics less the bulky per-run 'quality' dicts (they are in metrics.json)."""
+    if isinstance(metrics, dict):
+        return {k: _without_quality(v) for k, v in metrics.items() if k != "quality"}
+    if isinstance(metrics, list):
+        return [_without_quality(v) for v in metrics]
+    return metrics
