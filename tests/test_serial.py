@@ -24,7 +24,12 @@ from gaitlab.core.params import GaitParams
 from gaitlab.robot.catalog import load_robot
 from gaitlab.robot.generator import GaitGenerator
 from gaitlab.serial import State
-from gaitlab.serial.backend import SerialBackend, auto_telemetry_rate, list_ports
+from gaitlab.serial.backend import (
+    CLAMP_REPORTED_BEYOND,
+    SerialBackend,
+    auto_telemetry_rate,
+    list_ports,
+)
 from gaitlab.serial.calibration import (
     DEFAULT_LIMIT_MARGIN,
     CalibrationError,
@@ -402,9 +407,21 @@ def test_targets_beyond_the_limits_are_clamped_and_reported(model, make_emulator
     backend = make_backend(emulator.device)
     cal = backend.calibration
     q0 = backend.reset(np.zeros((4, 3)), base_height=0.2).q
-    backend.arm()
     wild = q0.copy()
     wild[0, 1] = cal.upper[0, 1] + 0.5  # RF hip beyond its upper limit
+    # Disarmed nothing is sent, so nothing counts as clamped (a robot resting at a mechanical
+    # stop beyond the calibrated limits once showed thousands of "clamped" targets here).
+    for _ in range(20):
+        backend.step(wild)
+    assert backend.stats["clamped_targets"] == 0 and backend.last_clamp is None
+    assert "clamped" not in backend.status.message
+    backend.arm()
+    # A target a few wire counts past a limit (a joint resting at it, as measured) is clamped
+    # but not reported: that is the measurement's rounding, not a bad target.
+    near = q0.copy()
+    near[0, 1] = cal.upper[0, 1] + 0.5 * CLAMP_REPORTED_BEYOND
+    drive(backend, 0.2, lambda t: near)
+    assert backend.stats["clamped_targets"] == 0 and backend.last_clamp is None
     # Until the joint reaches the limit (a busy machine may need longer than the 0.15 s the
     # rate limit takes).
     at_limit = lambda state: abs(state.q[0, 1] - cal.upper[0, 1]) < 0.01  # noqa: E731
@@ -412,7 +429,7 @@ def test_targets_beyond_the_limits_are_clamped_and_reported(model, make_emulator
     assert at_limit(states[-1])
     stats = backend.stats
     assert stats["clamped_targets"] >= len(states) > 10
-    assert "FR_upper_joint" in backend.last_clamp and "upper limit" in backend.last_clamp
+    assert "FR_upper_joint" in backend.last_clamp and "above its upper limit" in backend.last_clamp
     assert "clamped" in backend.status.message
     lower, upper, _ = emulator.limits
     for _, raw in list(emulator.applied_targets):  # a copy: the emulator may still append

@@ -40,6 +40,7 @@ from gaitlab.serial.session import ACK_RETRY_INTERVAL
 from gaitlab.serial.units import encode_angles, rotate_body_to_world
 
 __all__ = [
+    "CLAMP_REPORTED_BEYOND",
     "DEFAULT_BAUD",
     "DEFAULT_LINK_TIMEOUT",
     "MAX_WIRE_SHARE",
@@ -71,6 +72,12 @@ STATS_MAX_AGE = 0.1
 
 HEARTBEAT_RATE = 50.0
 """Heartbeats per second [Hz]: round-trip samples, and liveness while disarmed."""
+
+CLAMP_REPORTED_BEYOND = 1e-3
+"""A target beyond a joint limit is always clamped, but counted and reported as clamped only
+when it is more than this beyond [rad] (five wire counts, 0.06 deg): a joint resting at a limit
+is measured up to a few counts past it (the wire's rounding both ways and the calibration's
+scale), and the stand-up after arming starts from the measured pose."""
 
 
 def auto_telemetry_rate(baud: float, control_rate: float = 300.0) -> int:
@@ -292,10 +299,16 @@ class SerialBackend(Backend):
         self._check_open()
         now = self._clock()
         cal, link = self.calibration, self.link
-        clamped, mask = cal.clamp(q)
-        if mask.any():
-            self._note_clamp(q, mask)
         if link.armed and link.link_ok:
+            # Only targets that are sent count as clamped (disarmed, the runner hands over the
+            # measured pose, which for a robot resting at a mechanical stop lies beyond the
+            # calibrated limits, and none of it reaches the servos), and only by more than the
+            # measurement's own rounding (CLAMP_REPORTED_BEYOND).
+            clamped, mask = cal.clamp(q)
+            if mask.any():
+                beyond = np.abs(clamped - q) > CLAMP_REPORTED_BEYOND
+                if beyond.any():
+                    self._note_clamp(q, beyond)
             last = self._last_step_time
             elapsed = self.dt if last is None else min(max(now - last, 0.0), self.dt)
             limit = cal.max_speed * elapsed
@@ -478,8 +491,11 @@ class SerialBackend(Backend):
         i, j = (int(k) for k in np.argwhere(mask)[0])
         value = float(q[i, j])
         lo, hi = float(self.calibration.lower[i, j]), float(self.calibration.upper[i, j])
-        side = f"> upper limit {hi:+.3f}" if value > hi else f"< lower limit {lo:+.3f}"
-        self._last_clamp = f"{self.model.joint_names[i][j]} {value:+.3f} rad {side} rad"
+        if value > hi:
+            side = f"{1e3 * (value - hi):.1f} mrad above its upper limit {hi:+.4f} rad"
+        else:
+            side = f"{1e3 * (lo - value):.1f} mrad below its lower limit {lo:+.4f} rad"
+        self._last_clamp = f"{self.model.joint_names[i][j]} {value:+.4f} rad, {side}"
 
     def _measurement(self) -> _Measured:
         """The newest telemetry in gaitlab terms, converted once per telemetry frame (the last
