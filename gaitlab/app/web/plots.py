@@ -12,12 +12,12 @@ What the issue found and what this does instead:
   row's base (uPlot ``fillTo``) so fills never cover each other;
 * legend values always read "--" (uPlot shows values under the cursor only): uPlot's legend is
   off and an HTML legend under each plot shows every leg's newest value, refreshed with the data;
-* a plot on a tab not in view showed a stale one-second window beside its data, forever (found in
-  a headless browser, every plot, every time): viser 1.1 keeps a live plot's x range *relative*
-  to its data (to keep a user's zoom) and, for a plot whose data slides along while the plot is
-  not drawn, that relative window drifts off the data. The x axis is therefore time before the
-  newest tick, over a fixed range (:data:`WINDOW_S`): a scrolling strip chart, which viser leaves
-  alone (the legend shows the newest tick's time, the status line's ``t``).
+* a plot on a tab not in view showed a stale one-second window beside its data, forever (found in a
+  headless browser busy drawing the robot, every plot): viser 1.1 keeps a live plot's x range
+  *relative* to its data (to keep a user's zoom) and, for a plot whose data slides along while the
+  plot is not drawn, that relative window drifts off the data. The x axis is therefore time before
+  the newest tick, over a fixed range (:data:`WINDOW_S`): a scrolling strip chart, which viser
+  leaves alone (the legend shows the newest tick's time, the status line's ``t``).
 """
 
 from __future__ import annotations
@@ -31,7 +31,14 @@ import viser
 
 from gaitlab.core.legs import LEG_NAMES
 
-__all__ = ["LEG_STROKES", "LegPlots", "MAX_POINTS", "WINDOW_S", "strip_chart_x"]
+__all__ = [
+    "LEG_STROKES",
+    "LegPlots",
+    "MAX_POINTS",
+    "WINDOW_S",
+    "empty_strip_chart",
+    "strip_chart_x",
+]
 
 LEG_STROKES = ("#e6503c", "#3c8ce6", "#f0aa28", "#5abe5a")
 """Trace colour per leg (RF, LF, RH, LH), the scene's leg colours."""
@@ -51,6 +58,12 @@ def strip_chart_x(seconds: float) -> dict[str, Any]:
     return {"time": False, "auto": False, "range": [-float(seconds), 0.0]}
 
 
+def empty_strip_chart(series: int) -> tuple[np.ndarray, ...]:
+    """Data of a strip chart with ``series`` series and nothing in them yet (uPlot needs at
+    least two x values)."""
+    return (np.array([-1e-3, 0.0]), *(np.full(2, np.nan) for _ in range(series)))
+
+
 def _legend(title: str, values: list[str]) -> str:
     cells = " ".join(
         f'<span style="color:{c};font-weight:600">■ {n}</span> {html.escape(v)}'
@@ -67,18 +80,13 @@ def _plot(gui: viser.GuiApi, title: str, *, fill: bool) -> Any:
             s.update(fill=colour + "88", fillTo=float(k), width=1.0)
         series.append(s)
     return gui.add_uplot(
-        data=_empty(),
+        data=empty_strip_chart(len(LEG_NAMES)),
         series=({"label": "t - now [s]"}, *series),
         scales={"x": strip_chart_x(WINDOW_S), "y": {"auto": False, "range": [-0.1, 4.1]}},
         legend={"show": False},
         title=title,
         aspect=2.0,
     )
-
-
-def _empty() -> tuple[np.ndarray, ...]:
-    """Two points with no values: an empty plot (uPlot needs at least two x values)."""
-    return (np.array([-1e-3, 0.0]), *(np.full(2, np.nan) for _ in LEG_NAMES))
 
 
 class LegPlots:
@@ -99,8 +107,8 @@ class LegPlots:
         """Forget the history before backend time ``since`` [s] (reset, gait switch)."""
         self._since = since
         self.span = None
-        self.phase_plot.data = _empty()
-        self.gait_plot.data = _empty()
+        self.phase_plot.data = empty_strip_chart(len(LEG_NAMES))
+        self.gait_plot.data = empty_strip_chart(len(LEG_NAMES))
 
     @property
     def since(self) -> float:

@@ -17,7 +17,7 @@ import viser
 
 from gaitlab.app.quality import QualityRecorder
 from gaitlab.app.runner import RunnerSnapshot
-from gaitlab.app.web.plots import strip_chart_x
+from gaitlab.app.web.plots import empty_strip_chart, strip_chart_x
 from gaitlab.core.metrics import GaitMetrics
 
 __all__ = ["QualityPanel"]
@@ -55,10 +55,6 @@ def describe(m: GaitMetrics) -> str:
     return "\n".join(lines)
 
 
-_EMPTY = (np.array([-1e-3, 0.0]), np.full(2, np.nan), np.full(2, np.nan))
-"""An empty plot (uPlot needs two x values)."""
-
-
 class QualityPanel:
     """The Quality tab's widgets; build it inside the tab's context."""
 
@@ -75,7 +71,7 @@ class QualityPanel:
         points = int(PLOT_SECONDS * 5) + 1
         self._history: collections.deque[tuple[float, ...]] = collections.deque(maxlen=points)
         self._speed_plot = gui.add_uplot(
-            data=_EMPTY,
+            data=empty_strip_chart(2),
             series=(
                 {"label": "t - now [s]"},
                 {"label": "measured [m/s]", "stroke": "#2a7de1", "width": 2},
@@ -86,7 +82,7 @@ class QualityPanel:
             aspect=2.0,
         )
         self._attitude_plot = gui.add_uplot(
-            data=_EMPTY,
+            data=empty_strip_chart(2),
             series=(
                 {"label": "t - now [s]"},
                 {"label": "roll [°]", "stroke": "#e6503c", "width": 1.5},
